@@ -1,16 +1,27 @@
-"""Registration benchmark: physics survival of TICR- versus ICP-registered candidates.
+"""Registration benchmark: physics survival of TICR- versus ICP-registered candidates, and the time
+of one planner iteration's registration plus physics check.
 
-    python benchmarks/registration.py [--seeds 10000] [--stones 40]
+    python benchmarks/registration.py [--seeds 10000] [--timing-seeds 20000] [--top 5000] [--workers 2]
 
-On a partially built freestanding wall (generated stones, a first course, fixed seed), the same
-seeds are registered by TICR and by plain ICP and every result is dropped in the physics engine.
-The paper measured 24.6 % (TICR) versus 15.0 % (ICP) survival, a ratio of 1.6. Also prints
-candidates registered per second on one core.
+On a partially built freestanding wall (40 generated stones, fixed seed: a first course of 20, the
+other 20 the inventory) the rim and the seeds are computed once. Then:
+
+1. the paper's comparison: the same ``--seeds`` seeds are registered by TICR and by plain ICP and
+   every result is dropped in the physics engine (paper: 24.6 % versus 15.0 % survive, 1.6x);
+2. the planner's sequence on ``--timing-seeds`` seeds: TICR on all, sorted by foot-point RMSE, the
+   top ``--top`` through physics, then the second pass (the paper ran the sequence twice per
+   planner iteration; goal for one pass: under 2 min on 2 cores; the paper took ~4.8 min for its
+   whole solver iteration).
+
+Prints candidates registered per second per core, where registration stopped and why, and the
+survival rates. Run it on an otherwise idle machine: the timings use every worker given.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import os
 import time
 
 import numpy as np
@@ -18,48 +29,88 @@ import numpy as np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=10_000)
+    parser.add_argument("--seeds", type=int, default=10_000, help="seeds of the TICR/ICP survival comparison")
+    parser.add_argument("--timing-seeds", type=int, default=20_000, help="seeds of the timed planner sequence (0: skip)")
+    parser.add_argument("--top", type=int, default=5_000, help="n_top: registered candidates sent to physics")
     parser.add_argument("--stones", type=int, default=40)
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     args = parser.parse_args()
 
     from drystone.construction.inventory import digitize_generated
     from drystone.planning.courses import lay_course
-    from drystone.planning.physics_check import ConvexPartsCache, check_candidates, physics_world
-    from drystone.planning.registration import register, search_space, stone_samples
+    from drystone.planning.physics_check import ConvexPartsCache, check_candidates, physics_world, register_and_check
+    from drystone.planning.registration import STOP_REASONS, register_batch, search_space, stone_samples
     from drystone.planning.rim import find_rim
     from drystone.planning.scene import Scene
     from drystone.planning.seeding import SeedingConfig, seed_candidates
     from drystone.planning.wall import example_wall
     from drystone.sim.stones import StoneGeneratorConfig, generate_stones
 
+    start = time.perf_counter()
     stones = digitize_generated(generate_stones(args.stones, seed=3, config=StoneGeneratorConfig(intermediate_axis_range_m=(0.4, 1.0))),
-                                id_prefix="w")
+                                id_prefix="w", workers=args.workers)
     wall = example_wall("freestanding")
     scene, used = lay_course(wall, Scene.flat_ground((-3.0, -4.0), (13.0, 4.0)), stones[: args.stones // 2])
     inventory = [s for s in stones if all(s.id != u.id for u in used)]
+    parts = ConvexPartsCache()
+    for stone in stones:
+        parts(stone)
+    print(f"setup: {len(stones)} stones digitized and decomposed in {time.perf_counter() - start:.0f} s; "
+          f"a course of {len(used)}, {len(inventory)} in the inventory; {args.workers} workers")
+
+    start = time.perf_counter()
     rim = find_rim(wall, scene)
-    seeds = seed_candidates(wall, rim, inventory, config=SeedingConfig(max_seeds=args.seeds))
+    seeds = seed_candidates(wall, rim, inventory, config=SeedingConfig(max_seeds=max(args.seeds, args.timing_seeds)))
+    seeding = time.perf_counter() - start
     start = time.perf_counter()
     space = search_space(wall, scene)
-    parts = ConvexPartsCache()
     world = physics_world(scene, parts)
-    setup = time.perf_counter() - start
-    samples = {s.id: stone_samples(s) for s in inventory}
-    print(f"registration benchmark: freestanding wall with a course of {len(used)} stones, {len(inventory)} stones in "
-          f"inventory, {len(seeds)} seeds; fields and physics world built in {setup:.1f} s")
+    samples = [stone_samples(s) for s in inventory]
+    fields = time.perf_counter() - start
+    print(f"rim and {len(seeds)} seeds in {seeding:.1f} s; search-space fields and physics world in {fields:.1f} s")
+
+    count = min(args.seeds, len(seeds))
+    print(f"\n1. survival of {count} seeds, every registered candidate dropped")
+    survival = {}
     for method in ("ticr", "icp"):
         start = time.perf_counter()
-        poses = np.empty_like(seeds.T_world_stone)
-        for i in range(len(seeds)):
-            stone = inventory[int(seeds.stone_index[i])]
-            poses[i] = register(stone, seeds.T_world_stone[i], space, method=method, samples=samples[stone.id]).T_world_stone
+        result = register_batch(inventory, seeds.stone_index[:count], seeds.T_world_stone[:count], space, method=method,
+                                samples=samples, workers=args.workers)
         registered = time.perf_counter() - start
         start = time.perf_counter()
-        drops = check_candidates(world, inventory, seeds.stone_index, poses, parts)
+        drops = check_candidates(world, inventory, seeds.stone_index[:count], result.T_world_stone, parts, workers=args.workers)
         simulated = time.perf_counter() - start
-        survived = np.mean([d.survived for d in drops])
-        print(f"  {method.upper():4s}: survival {100 * survived:.1f} %  registration {len(seeds) / registered:.0f} candidates/s "
-              f"({registered:.1f} s), physics {simulated:.1f} s ({1000 * simulated / len(seeds):.2f} ms/drop)")
+        survived = np.array([d.survived for d in drops])
+        survival[method] = survived.mean()
+        stops = collections.Counter(STOP_REASONS[k] for k in result.stop_reason)
+        print(f"  {method.upper():4s}: survival {100 * survived.mean():5.1f} %  (of those penetrating < 1 cm: "
+              f"{100 * survived[result.penetration_m < 0.01].mean() if (result.penetration_m < 0.01).any() else 0:.1f} %)")
+        print(f"        registration {count / registered / args.workers:.0f} candidates/s/core ({registered:.1f} s), "
+              f"mean {result.iterations.mean():.1f} iterations; stops: "
+              + ", ".join(f"{name} {stops[name]}" for name in STOP_REASONS if stops[name]))
+        print(f"        physics {simulated:.1f} s ({1000 * simulated * args.workers / count:.2f} ms/drop/core)")
+    ratio = survival["ticr"] / survival["icp"] if survival["icp"] > 0 else float("inf")
+    print(f"  ratio TICR/ICP {ratio:.2f} (paper 24.6 % / 15.0 % = 1.64; goals: ratio >= 1.6, TICR >= 25 %)")
+
+    if args.timing_seeds:
+        count = min(args.timing_seeds, len(seeds))
+        print(f"\n2. the planner's sequence: {count} seeds, TICR, top {args.top} by RMSE through physics, twice")
+        marks: dict[str, float] = {}
+        start = time.perf_counter()
+
+        def progress(stage: str, done: int, total: int) -> None:
+            marks[stage] = time.perf_counter() - start
+
+        checked = register_and_check(inventory, seeds.stone_index[:count], seeds.T_world_stone[:count], space, world, parts,
+                                     top=args.top, passes=2, samples=samples, workers=args.workers, progress=progress)
+        total = time.perf_counter() - start
+        first = marks.get("physics 1", total)
+        print(f"  pass 1: registration {marks.get('registration 1', 0):.0f} s, physics {first - marks.get('registration 1', 0):.0f} s, "
+              f"together {first:.0f} s (goal < 120 s on 2 cores)")
+        print(f"  pass 2: {int((checked.passes == 2).sum())} candidates again, {total - first:.0f} s; whole sequence {total:.0f} s")
+        once = checked.survived & (checked.passes == 1)
+        print(f"  survived: {int(once.sum())} after pass 1, {int(checked.survived.sum())} after pass 2 "
+              f"({100 * checked.survived.mean():.1f} % of the top {len(checked)})")
 
 
 if __name__ == "__main__":

@@ -96,3 +96,11 @@ def test_wall_build_and_seed_planning(tmp_path, capsys):
     seeds = np.load(tmp_path / "seeds" / "seeds.npz")
     assert len(seeds["T_world_stone"]) > 0 and set(seeds["stone_ids"]) == {"stone-0000", "stone-0001"}
     assert len(trimesh.load(tmp_path / "seeds" / "seeding.glb").geometry) > 3
+    capsys.readouterr()
+    out = tmp_path / "candidates"
+    assert main(["plan", "register", "--wall", design, "--db", db, "--seeds", "60", "--top", "20", "--passes", "1",
+                 "--workers", "1", "--out", str(out)]) == 0
+    assert "candidates survived the physics check" in capsys.readouterr().out
+    candidates = np.load(out / "candidates.npz")
+    assert 0 < len(candidates["rmse_m"]) <= 20 and set(candidates["stone_ids"]) <= {"stone-0000", "stone-0001"}
+    assert list((tmp_path / ".drystone-cache" / "convex").glob("stone-0000-*.npz"))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from collections.abc import Sequence
@@ -232,17 +233,12 @@ def cmd_wall_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_plan_seeds(args: argparse.Namespace) -> int:
-    import time
-
-    from drystone.planning.outputs import write_seeding
-    from drystone.planning.rim import find_rim
+def _planning_inputs(args: argparse.Namespace):
+    """The wall, the scene (default: flat ground at the foundation) and the inventory's stones."""
     from drystone.planning.scene import Scene
-    from drystone.planning.seeding import seed_candidates
     from drystone.planning.wall import load_wall
     from drystone.twin.database import Inventory
 
-    console = _console()
     wall = load_wall(args.wall, units=args.units)
     with Inventory(args.db, create=False) as database:
         stones = database.get_all(status="in_inventory")
@@ -254,6 +250,18 @@ def cmd_plan_seeds(args: argparse.Namespace) -> int:
             scene = Scene.flat_ground(tuple(lower), tuple(upper), z_m=wall.foundation_z_m)
     if not stones:
         raise DrystoneError("the inventory holds no stones with status in_inventory")
+    return wall, scene, stones
+
+
+def cmd_plan_seeds(args: argparse.Namespace) -> int:
+    import time
+
+    from drystone.planning.outputs import write_seeding
+    from drystone.planning.rim import find_rim
+    from drystone.planning.seeding import seed_candidates
+
+    console = _console()
+    wall, scene, stones = _planning_inputs(args)
     start = time.perf_counter()
     rim = find_rim(wall, scene)
     if not rim.ok:
@@ -264,6 +272,49 @@ def cmd_plan_seeds(args: argparse.Namespace) -> int:
     paths = write_seeding(args.out, wall, scene, rim, seeds, stones, sample=args.sample)
     console.print(f"{len(rim.points)} rim frames ({int(rim.is_key.sum())} key, {int(rim.is_seed.sum())} seed), "
                   f"{len(seeds)} seeds from {len(stones)} stones in {elapsed:.2f} s; wrote {', '.join(p.name for p in paths)} to {args.out}")
+    return 0
+
+
+def cmd_plan_register(args: argparse.Namespace) -> int:
+    import time
+
+    from drystone.planning.outputs import write_candidates
+    from drystone.planning.physics_check import ConvexPartsCache, physics_world, register_and_check
+    from drystone.planning.registration import search_space
+    from drystone.planning.rim import find_rim
+    from drystone.planning.seeding import SeedingConfig, seed_candidates
+
+    console = _console()
+    wall, scene, stones = _planning_inputs(args)
+    start = time.perf_counter()
+    rim = find_rim(wall, scene)
+    if not rim.ok:
+        console.print(f"no rim: {rim.reason}")
+        return 1
+    seeds = seed_candidates(wall, rim, stones, seed=args.seed, config=SeedingConfig(max_seeds=args.seeds))
+    console.print(f"{len(seeds)} seeds from {len(stones)} stones in {time.perf_counter() - start:.1f} s")
+    parts = ConvexPartsCache(Path(args.db).resolve().parent / ".drystone-cache" / "convex")
+    with _progress() as bar:
+        task = bar.add_task("convex parts", total=len(stones) + len(scene.placed))
+        for stone in list(stones) + [p.stone for p in scene.placed]:
+            parts(stone)
+            bar.advance(task)
+        space = search_space(wall, scene)
+        world = physics_world(scene, parts)
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        start = time.perf_counter()
+        checked = register_and_check(stones, seeds.stone_index, seeds.T_world_stone, space, world, parts, top=args.top,
+                                     passes=args.passes, workers=args.workers or (os.cpu_count() or 1), progress=progress)
+    elapsed = time.perf_counter() - start
+    paths = write_candidates(args.out, wall, scene, checked, stones, sample=args.sample)
+    console.print(f"{int(checked.survived.sum())} of the top {len(checked)} candidates survived the physics check "
+                  f"({elapsed:.0f} s); wrote {', '.join(p.name for p in paths)} to {args.out}")
     return 0
 
 
@@ -371,6 +422,18 @@ def build_parser() -> argparse.ArgumentParser:
     seeds.add_argument("--sample", type=int, default=20, help="seeded stones drawn in seeding.glb")
     seeds.add_argument("--out", default="seeds")
     seeds.set_defaults(func=cmd_plan_seeds)
+    register = with_db(plan.add_parser("register", help="seed, register by TICR and physics-check candidate placements"))
+    register.add_argument("--wall", required=True, help="wall design TOML or centre mesh")
+    register.add_argument("--units", help="units of a centre mesh")
+    register.add_argument("--scene", help="scene JSON (ground and placed stones); default: flat ground at the foundation")
+    register.add_argument("--seed", type=int, default=0)
+    register.add_argument("--seeds", type=int, default=20_000, help="n: seeds kept (paper: about 2x10^4)")
+    register.add_argument("--top", type=int, default=5_000, help="n_top: registered candidates physics-checked (paper: 5x10^3)")
+    register.add_argument("--passes", type=int, default=2, choices=(1, 2), help="registration-plus-physics passes (paper: 2)")
+    register.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    register.add_argument("--sample", type=int, default=20, help="surviving candidates drawn in candidates.glb")
+    register.add_argument("--out", default="candidates")
+    register.set_defaults(func=cmd_plan_register)
 
     inventory = commands.add_parser("inventory", help="the stone inventory").add_subparsers(dest="inventory", required=True)
     imp = with_db(inventory.add_parser("import", help="import a folder of meshes (OBJ, PLY, STL, ...) as stones"))

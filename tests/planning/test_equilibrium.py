@@ -237,3 +237,33 @@ def test_bad_input_raises():
         voxel_subsample(points, normals, 0.0)
     with pytest.raises(ValueError, match="normals must have the shape of points"):
         voxel_subsample(points, normals[:, :2], 0.1)
+
+
+def test_groups_give_what_each_stone_gives_alone(rng):
+    """The batched form (registration's inner loop) is the one-stone test applied per group."""
+    from drystone.planning.equilibrium import equilibria_of_groups
+
+    points, normals, centroid = box_on_plane()
+    cases = [(points, normals, centroid),  # flat: balanced
+             (points[points[:, 0] < -0.2], normals[points[:, 0] < -0.2], centroid),  # overhanging: tips
+             (points @ rotation_y(0.7).T, normals @ rotation_y(0.7).T, rotation_y(0.7) @ centroid)]  # steep: slides
+    groups = np.concatenate([np.full(len(p), i) for i, (p, _, _) in enumerate(cases)])
+    ok, axes = equilibria_of_groups(np.concatenate([c[0] for c in cases]), np.concatenate([c[1] for c in cases]), groups,
+                                    np.array([c[2] for c in cases]), np.full(3, 0.5), EquilibriumConfig())
+    for i, (p, n, c) in enumerate(cases):
+        alone = static_equilibrium(p, n, MASS_KG, c, length_scale_m=0.5)
+        assert ok[i] == alone.ok
+        np.testing.assert_allclose(axes[i], alone.rotation_axis, atol=1e-9)
+    assert list(ok) == [True, False, False]
+
+
+def test_voxel_subsample_of_groups_keeps_groups_apart(rng):
+    from drystone.planning.equilibrium import voxel_subsample_groups
+
+    points = rng.uniform(0.0, 0.3, size=(200, 3))
+    normals = np.tile([0.0, 0.0, 1.0], (200, 1))
+    groups = np.repeat([0, 1], 100)
+    sub, _, sub_groups = voxel_subsample_groups(points, normals, groups, 0.1)
+    for g in (0, 1):
+        alone, _ = voxel_subsample(points[groups == g], normals[groups == g], 0.1)
+        np.testing.assert_array_equal(sub[sub_groups == g], alone)

@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from drystone.geometry.transforms import make_transform, rotation_about_axis, transform_points
-from drystone.planning.registration import register, search_space
+from drystone.planning.registration import STOP_REASONS, register, register_batch, search_space, stone_samples
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallDesign, wall_from_design
 from drystone.stones.digitize import stone_from_mesh
@@ -65,3 +65,65 @@ def test_icp_penetrates_or_stays_tilted_where_ticr_does_not(space, box):
 def test_unknown_method_is_refused(space, box):
     with pytest.raises(ValueError, match="method"):
         register(box, np.eye(4), space, method="magic")
+
+
+def test_a_batch_registers_each_candidate_as_it_would_alone(space, box):
+    poses = np.array([make_transform(np.eye(3), [2.0, 0.0, 0.25]),
+                      make_transform(rotation_about_axis([1.0, 0.0, 0.0], np.radians(15.0)), [2.5, 0.1, 0.23]),
+                      make_transform(rotation_about_axis([0.0, 1.0, 0.0], np.radians(-10.0)), [1.5, -0.2, 0.3])])
+    batch = register_batch([box], np.zeros(3, dtype=np.int64), poses, space)
+    for i, T0 in enumerate(poses):
+        alone = register(box, T0, space)
+        np.testing.assert_allclose(batch.T_world_stone[i], alone.T_world_stone, atol=1e-9)
+        assert batch[i].iterations == alone.iterations and batch[i].stop_reason == alone.stop_reason
+    clear = batch.penetration_m <= 0.01
+    assert list(batch.ranked()) == list(np.flatnonzero(clear)[np.argsort(batch.rmse_m[clear], kind="stable")]) + \
+        list(np.flatnonzero(~clear)[np.argsort(batch.rmse_m[~clear], kind="stable")])
+
+
+def test_a_neighbours_corner_between_sample_points_does_not_pierce_the_stone(box):
+    """A pyramid's apex pokes up under the middle of a box whose only sample points are near its
+    rim: the box's samples cannot see the apex, the reverse test (the placed stone's vertices
+    against the box's own distance field) must stop the box on it."""
+    wall = wall_from_design(WallDesign(name="box", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=2.0, mean_thickness_m=1.5,
+                                       rake_deg=(0.0, 0.0)))
+    apex_m = 0.4
+    pyramid_mesh = trimesh.Trimesh(vertices=[[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0], [0.0, 0.0, apex_m]],
+                                   faces=[[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    pyramid = stone_from_mesh(pyramid_mesh.vertices, pyramid_mesh.faces, stone_id="pyramid").stone
+    T_world_pyramid = make_transform(np.eye(3), [2.0, 0.0, 0.0]) @ pyramid.T_source_stone
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0)).with_stone(pyramid, T_world_pyramid)
+    space = search_space(wall, scene)
+    points, normals = stone_samples(box)
+    rim = np.linalg.norm(points[:, :2], axis=1) > 0.2  # nothing near the middle of the faces
+    T0 = make_transform(np.eye(3), [2.0, 0.0, apex_m + 0.15 + 0.1])  # box (0.3 high) 10 cm above the apex
+    result = register(box, T0, space, samples=(points[rim], normals[rim]))
+    apex_in_box = transform_points(np.linalg.inv(result.T_world_stone), [[2.0, 0.0, apex_m]])[0]
+    depth = np.min(np.array([0.3, 0.25, 0.15]) - np.abs(apex_in_box))  # > 0: the apex is inside the box
+    assert depth < 0.01
+    assert result.penetration_m < 0.015
+
+
+def test_a_candidate_with_nothing_in_reach_is_lost(space, box):
+    far = make_transform(np.eye(3), [2.0, 0.0, 5.0])  # 3 m above the wall's top: no foot point within d_i
+    result = register(box, far, space)
+    assert result.stop_reason == "lost" and result.iterations == 1 and not result.converged
+    assert set(STOP_REASONS) >= {result.stop_reason}
+
+
+def test_bad_batches_are_refused(space, box):
+    with pytest.raises(ValueError, match="stone_index"):
+        register_batch([box], np.array([1]), np.eye(4)[None], space)
+    with pytest.raises(ValueError, match="T_world_stone"):
+        register_batch([box], np.array([0, 0]), np.eye(4)[None], space)
+
+
+def test_ranking_puts_penetrating_candidates_last_whatever_their_rmse():
+    from drystone.planning.registration import RegistrationBatch
+
+    n = 4
+    batch = RegistrationBatch(T_world_stone=np.tile(np.eye(4), (n, 1, 1)), converged=np.ones(n, bool),
+                              iterations=np.ones(n, np.int64), rmse_m=np.array([0.05, 0.01, 0.03, np.inf]),
+                              in_equilibrium=np.ones(n, bool), penetration_m=np.array([0.0, 0.12, 0.0, 0.0]),
+                              contacts=np.ones(n, np.int64), stop_reason=np.zeros(n, np.int8))
+    assert list(batch.ranked()) == [2, 0, 3, 1]

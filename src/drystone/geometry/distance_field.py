@@ -7,6 +7,7 @@ scene's once per planning iteration) and then interpolated, value and gradient t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,49 +58,7 @@ class DistanceField:
         Outside the grid the value is that of the nearest node on the grid's border plus the
         distance to the grid box: a lower bound of the true distance that stays continuous.
         """
-        points = np.asarray(points, dtype=float)
-        if points.ndim != 2 or points.shape[1] != 3:
-            raise ValueError(f"points must be (N, 3), got {points.shape}")
-        shape = np.array(self.shape)
-        clamped = np.clip(points, self.origin, self.upper)
-        outside = points - clamped
-        outside_distance = np.linalg.norm(outside, axis=1)
-
-        u = (clamped - self.origin) / self.spacing_m
-        i0 = np.minimum(np.floor(u).astype(np.int64), shape - 2)
-        t = u - i0
-        v = self.values
-        x0, y0, z0 = i0[:, 0], i0[:, 1], i0[:, 2]
-        c000 = v[x0, y0, z0]
-        c100 = v[x0 + 1, y0, z0]
-        c010 = v[x0, y0 + 1, z0]
-        c110 = v[x0 + 1, y0 + 1, z0]
-        c001 = v[x0, y0, z0 + 1]
-        c101 = v[x0 + 1, y0, z0 + 1]
-        c011 = v[x0, y0 + 1, z0 + 1]
-        c111 = v[x0 + 1, y0 + 1, z0 + 1]
-        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
-        # Interpolate along x, then y, then z; the gradient is the derivative of the same polynomial.
-        c00 = c000 + tx * (c100 - c000)
-        c10 = c010 + tx * (c110 - c010)
-        c01 = c001 + tx * (c101 - c001)
-        c11 = c011 + tx * (c111 - c011)
-        c0 = c00 + ty * (c10 - c00)
-        c1 = c01 + ty * (c11 - c01)
-        value = c0 + tz * (c1 - c0)
-
-        dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
-        dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
-        dx = dx0 + tz * (dx1 - dx0)
-        dy = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
-        dz = c1 - c0
-        gradient = np.stack([dx, dy, dz], axis=1) / self.spacing_m
-
-        far = outside_distance > 0
-        if np.any(far):
-            value = value + outside_distance
-            gradient[far] = outside[far] / outside_distance[far, None]
-        return value.astype(float), gradient.astype(float)
+        return sample_together((self,), points)[0]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The record as plain arrays (for storage)."""
@@ -109,6 +68,58 @@ class DistanceField:
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "DistanceField":
         """Inverse of `to_arrays`."""
         return cls(origin=arrays["origin"], spacing_m=float(arrays["spacing_m"]), values=arrays["values"])
+
+
+def sample_together(fields: Sequence[DistanceField], points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:meth:`DistanceField.sample` of several fields on one grid (same origin, spacing and
+    shape) at the same points: the cell lookup and weights are computed once for all of them.
+
+    Returns one ((N,) distances, (N, 3) gradients) pair per field, in order.
+    """
+    first = fields[0]
+    for other in fields[1:]:
+        if other.shape != first.shape or other.spacing_m != first.spacing_m or not np.array_equal(other.origin, first.origin):
+            raise ValueError("fields must share one grid (origin, spacing and shape)")
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {points.shape}")
+    nx, ny, nz = first.shape
+    clamped = np.clip(points, first.origin, first.upper)
+    outside = points - clamped
+    outside_distance = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+    far = outside_distance > 0
+
+    u = (clamped - first.origin) / first.spacing_m
+    i0 = np.minimum(np.floor(u).astype(np.int64), np.array([nx, ny, nz]) - 2)
+    t = u - i0
+    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+    base = (i0[:, 0] * ny + i0[:, 1]) * nz + i0[:, 2]  # flat index of corner (0, 0, 0)
+    sx, sy = ny * nz, nz
+    results = []
+    for field_ in fields:
+        v = field_.values.reshape(-1)
+        c000, c100, c010, c110 = v[base], v[base + sx], v[base + sy], v[base + sx + sy]
+        c001, c101, c011, c111 = v[base + 1], v[base + sx + 1], v[base + sy + 1], v[base + sx + sy + 1]
+        # Interpolate along x, then y, then z; the gradient is the derivative of the same polynomial.
+        c00 = c000 + tx * (c100 - c000)
+        c10 = c010 + tx * (c110 - c010)
+        c01 = c001 + tx * (c101 - c001)
+        c11 = c011 + tx * (c111 - c011)
+        c0 = c00 + ty * (c10 - c00)
+        c1 = c01 + ty * (c11 - c01)
+        value = c0 + tz * (c1 - c0)
+        dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
+        dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
+        gradient = np.empty((len(points), 3))
+        gradient[:, 0] = dx0 + tz * (dx1 - dx0)
+        gradient[:, 1] = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
+        gradient[:, 2] = c1 - c0
+        gradient /= field_.spacing_m
+        if far.any():
+            value = value + outside_distance
+            gradient[far] = outside[far] / outside_distance[far, None]
+        results.append((value.astype(float), gradient))
+    return results
 
 
 def distance_field_from_mesh(

@@ -170,22 +170,46 @@ def voxel_subsample(points: np.ndarray, normals: np.ndarray, voxel_m: float) -> 
     if (length <= _DEGENERATE).any():
         raise InputError(f"normals must be non-zero, got {int((length <= _DEGENERATE).sum())} zero normals")
     unit = normals / length[:, None]
+    points, normals, _ = voxel_subsample_groups(points, unit, np.zeros(len(points), dtype=np.int64), voxel_m)
+    return points, normals
 
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    _, voxel, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+
+def voxel_subsample_groups(
+    points: np.ndarray, unit_normals: np.ndarray, groups: np.ndarray, voxel_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`voxel_subsample` of many point sets at once (one per candidate of a batch).
+
+    Args:
+        points: (N, 3) float64, metres; unit_normals: (N, 3) float64, unit (not checked: the
+            batched registration calls this in its inner loop).
+        groups: (N,) int64 >= 0: which set each point belongs to; voxels never span two sets.
+        voxel_m: voxel edge length, metres.
+
+    Returns:
+        Representatives (M, 3), their unit normals (M, 3) and groups (M,), ordered by group and
+        then lexicographically by voxel (the order :func:`voxel_subsample` gives one set).
+    """
+    if len(points) == 0:
+        return points.copy(), unit_normals.copy(), np.asarray(groups, dtype=np.int64).copy()
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    # One integer per (group, voxel), ordered like the tuple (group, ix, iy, iz).
+    keys = ((np.asarray(groups, dtype=np.int64) * span[0] + cells[:, 0]) * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, voxel, counts = np.unique(keys, return_inverse=True, return_counts=True)
     voxel = voxel.ravel()
     m = len(counts)
     centroid = np.stack([np.bincount(voxel, points[:, k], minlength=m) for k in range(3)], axis=1) / counts[:, None]
-    distance = np.linalg.norm(points - centroid[voxel], axis=1)
+    distance = np.einsum("ij,ij->i", points - centroid[voxel], points - centroid[voxel])
     # Nearest point to its voxel centroid: sort by (voxel, distance), take each voxel's first.
     order = np.lexsort((distance, voxel))
     first = order[np.searchsorted(voxel[order], np.arange(m))]
-    mean = np.stack([np.bincount(voxel, unit[:, k], minlength=m) for k in range(3)], axis=1)
-    mean_length = np.linalg.norm(mean, axis=1)
+    mean = np.stack([np.bincount(voxel, unit_normals[:, k], minlength=m) for k in range(3)], axis=1)
+    mean_length = np.sqrt(np.einsum("ij,ij->i", mean, mean))
     cancelled = mean_length <= _DEGENERATE * counts
-    mean[cancelled] = unit[first[cancelled]]
+    mean[cancelled] = unit_normals[first[cancelled]]
     mean_length[cancelled] = 1.0
-    return points[first].copy(), mean / mean_length[:, None]
+    return points[first].copy(), mean / mean_length[:, None], np.asarray(groups, dtype=np.int64)[first]
 
 
 def friction_pyramid(normals: np.ndarray, friction_coefficient: float, edges: int) -> np.ndarray:
@@ -294,7 +318,14 @@ def static_equilibrium(
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
     if (length <= _DEGENERATE).any():
         raise InputError(f"contact_normals must be non-zero, got {int((length <= _DEGENERATE).sum())} zero normals")
-    normals = normals / length[:, None]
+    return solve_equilibrium(points, normals / length[:, None], weight_n, c, length_scale_m, config)
+
+
+def solve_equilibrium(points: np.ndarray, normals: np.ndarray, weight_n: float, c: np.ndarray, length_scale_m: float | None,
+                      config: EquilibriumConfig) -> EquilibriumResult:
+    """:func:`static_equilibrium` for callers that checked their input: (H >= 1, 3) contacts,
+    (H, 3) unit normals, the weight m g in newtons."""
+    count = len(points)
     lever = points - c
     if length_scale_m is None:
         length_scale_m = float(np.sqrt(np.einsum("ij,ij->i", lever, lever).max()))
@@ -305,7 +336,45 @@ def static_equilibrium(
     # Column (i, j) of the wrench matrix: pyramid edge e_ij and its moment about c_s over L.
     wrench = _pyramid_wrenches(normals, lever / scale, config.friction_coefficient, config.cone_edges)
     k = wrench.shape[1]
-    edges = wrench[:, :, :3]
+    lam, residual, ok, reason, axis = _balance(wrench, config)
+    forces = np.einsum("hk,hkd->hd", lam.reshape(count, k), wrench[:, :, :3]) * weight_n
+    return EquilibriumResult(
+        ok=ok, reason=reason, residual_force_n=residual[:3] * weight_n,
+        residual_torque_nm=residual[3:] * (weight_n * scale), rotation_axis=axis, contact_forces_n=forces,
+        contact_count=count, force_residual_fraction=float(np.linalg.norm(residual[:3])),
+        torque_residual_fraction=float(np.linalg.norm(residual[3:])), length_scale_m=scale,
+    )
+
+
+def equilibria_of_groups(points: np.ndarray, normals: np.ndarray, groups: np.ndarray, centroids: np.ndarray,
+                         length_scale_m: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 7 for many stones at once (the batched registration's inner loop; input not checked).
+
+    Args:
+        points, normals: (H, 3) contacts and unit support normals of all stones, world frame.
+        groups: (H,) int64 in [0, B), sorted: the stone of each contact.
+        centroids: (B, 3) the stones' centres of mass; length_scale_m: (B,) their L.
+
+    Returns:
+        (B,) in equilibrium (False without contacts) and (B, 3) omega (zeros when balanced,
+        without contacts or falling straight), as :func:`static_equilibrium` gives them.
+    """
+    batch = len(centroids)
+    ok = np.zeros(batch, dtype=bool)
+    axes = np.zeros((batch, 3))
+    if len(points) == 0:
+        return ok, axes
+    lever = (points - centroids[groups]) / length_scale_m[groups, None]
+    wrench = _pyramid_wrenches(normals, lever, config.friction_coefficient, config.cone_edges)
+    bounds = np.searchsorted(groups, np.arange(batch + 1))
+    for b in np.flatnonzero(np.diff(bounds)):
+        _, _, ok[b], _, axes[b] = _balance(wrench[bounds[b]:bounds[b + 1]], config)
+    return ok, axes
+
+
+def _balance(wrench: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray, np.ndarray, bool, str, np.ndarray]:
+    """NNLS of Eq. 7 on (H, K, 6) pyramid-edge wrenches (units m g, m g L): edge loads lambda,
+    the residual wrench, ok, reason and omega (module docstring)."""
     A = np.ascontiguousarray(wrench.reshape(-1, 6).T)
     b = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # contacts must carry the weight (units of m g)
     lam = _nonnegative_least_squares(A, b)
@@ -326,14 +395,7 @@ def static_equilibrium(
         axis = np.array([-residual[1], residual[0], 0.0])  # UP x residual force
         axis_length = float(np.hypot(axis[0], axis[1]))
         axis = axis / axis_length if axis_length > 1e-6 * force_fraction else np.zeros(3)  # vertical: no axis
-
-    forces = np.einsum("hk,hkd->hd", lam.reshape(count, k), edges) * weight_n
-    return EquilibriumResult(
-        ok=ok, reason=reason, residual_force_n=residual[:3] * weight_n,
-        residual_torque_nm=residual[3:] * (weight_n * scale), rotation_axis=axis, contact_forces_n=forces,
-        contact_count=count, force_residual_fraction=force_fraction, torque_residual_fraction=torque_fraction,
-        length_scale_m=scale,
-    )
+    return lam, residual, ok, reason, axis
 
 
 def _nonnegative_least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Files a person can look at after seeding: the wall, the rim, its key frames and sample seeds."""
+"""Files a person can look at after seeding and registration: the wall, the rim, its key frames,
+sample seeds, and the registered candidates that passed the physics check."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from drystone.geometry.io import atomic_write_bytes
 from drystone.geometry.transforms import transform_points
+from drystone.planning.physics_check import CheckedCandidates
 from drystone.planning.rim import Rim
 from drystone.planning.scene import Scene
 from drystone.planning.seeding import Seeds
@@ -17,7 +19,7 @@ from drystone.planning.wall import WallTarget
 from drystone.stones.record import Stone
 
 COLOURS = {"rim": (90, 90, 90, 255), "seed": (40, 120, 220, 255), "key": (230, 60, 40, 255), "wall": (200, 200, 120, 60),
-           "ground": (150, 130, 100, 255), "stone": (170, 170, 170, 255)}
+           "ground": (150, 130, 100, 255), "stone": (170, 170, 170, 255), "survivor": (60, 170, 80, 255)}
 
 
 def write_wall(wall: WallTarget, out_dir: str | Path) -> dict:
@@ -88,4 +90,42 @@ def write_seeding(
         mesh.visual.face_colors = COLOURS["seed"]
         glb.add_geometry(mesh, geom_name=f"seed_{rank}_{stone.id}")
     paths.append(atomic_write_bytes(out / "seeding.glb", glb.export(file_type="glb")))
+    return paths
+
+
+def write_candidates(out_dir: str | Path, wall: WallTarget, scene: Scene, checked: CheckedCandidates, stones: Sequence[Stone],
+                     *, sample: int = 20) -> list[Path]:
+    """Write candidates.npz (every physics-checked candidate: stone id, registered pose, RMSE,
+    survived, pass, displacement in physics) and candidates.glb (the wall, the scene and the
+    ``sample`` best-RMSE survivors, green)."""
+    import io
+
+    import trimesh
+
+    out = Path(out_dir)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, stone_ids=np.array([stones[int(i)].id for i in checked.stone_index]),
+                        seed_index=checked.seed_index, T_world_stone=checked.T_world_stone, rmse_m=checked.rmse_m,
+                        survived=checked.survived, passes=checked.passes,
+                        translation_m=np.array([d.translation_m for d in checked.drops]),
+                        rotation_deg=np.array([d.rotation_deg for d in checked.drops]))
+    paths = [atomic_write_bytes(out / "candidates.npz", buffer.getvalue())]
+    glb = trimesh.Scene()
+    volume = wall.to_trimesh()
+    volume.visual.face_colors = COLOURS["wall"]
+    glb.add_geometry(volume, geom_name="bounding_volume")
+    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
+    ground.visual.face_colors = COLOURS["ground"]
+    glb.add_geometry(ground, geom_name="ground")
+    for index, placed in enumerate(scene.placed, start=1):
+        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
+        mesh.visual.face_colors = COLOURS["stone"]
+        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    survivors = np.flatnonzero(checked.survived)
+    for rank, k in enumerate(survivors[np.argsort(checked.rmse_m[survivors], kind="stable")][:sample]):
+        stone = stones[int(checked.stone_index[k])]
+        mesh = trimesh.Trimesh(transform_points(checked.T_world_stone[k], stone.low_vertices), stone.low_faces, process=False)
+        mesh.visual.face_colors = COLOURS["survivor"]
+        glb.add_geometry(mesh, geom_name=f"candidate_{rank}_{stone.id}")
+    paths.append(atomic_write_bytes(out / "candidates.glb", glb.export(file_type="glb")))
     return paths

@@ -1,17 +1,32 @@
-"""The physics check of registered candidates (paper: the top n_top ~ 5x10^3 registered candidates
-are run through a rigid-body physics engine).
+"""The physics check of registered candidates (paper: "the top candidates (n_top ~ 5x10^3) were
+run through a rigid-body physics engine"; "this entire sequence of registration and simulation
+was iterated twice per execution of the geometric planner").
 
 Adapts the planner's records to the physics backend: the scene's ground and placed stones become
 a static world once per planning iteration; each candidate is dropped at its registered pose.
 Convex parts are made once per stone (coacd, about 1 s a stone) and cached by stone id.
+
+The sequence (:func:`register_and_check`): register every seed by TICR, sort by foot-point RMSE,
+drop the top n_top; then, for the second pass, register again the dropped candidates that moved,
+starting from where the physics left them (the stone's own way toward rest), and drop those
+again. A candidate survives if either pass's drop survived.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import hashlib
+import io
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from drystone.errors import InputError
+from drystone.geometry.io import atomic_write_bytes
+from drystone.planning.registration import RegistrationConfig, SearchSpace, register_batch
 from drystone.planning.scene import Scene
 from drystone.sim.convex import convex_parts
 from drystone.sim.physics import DropResult, PhysicsConfig, PhysicsWorld, RigidBody
@@ -19,15 +34,40 @@ from drystone.stones.record import Stone
 
 
 class ConvexPartsCache:
-    """Convex decompositions of stones' low-resolution meshes, made once per stone id."""
+    """Convex decompositions of stones' low-resolution meshes, made once per stone.
 
-    def __init__(self) -> None:
+    In memory by default; with ``directory`` also on disk, one ``<stone id>-<mesh hash>.npz`` per
+    stone, so later planning runs (and other processes) reuse them: a changed mesh has another
+    hash and is decomposed again. Files are written atomically.
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None) -> None:
         self._parts: dict[str, tuple[np.ndarray, ...]] = {}
+        self.directory = None if directory is None else Path(directory)
 
     def __call__(self, stone: Stone) -> tuple[np.ndarray, ...]:
-        if stone.id not in self._parts:
-            self._parts[stone.id] = convex_parts(stone.low_vertices, stone.low_faces)
-        return self._parts[stone.id]
+        key = f"{stone.id}-{_mesh_hash(stone)}"
+        if key in self._parts:
+            return self._parts[key]
+        path = None if self.directory is None else self.directory / f"{key}.npz"
+        if path is not None and path.exists():
+            with np.load(path) as archive:
+                parts = tuple(archive[f"part_{i}"] for i in range(len(archive.files)))
+        else:
+            parts = convex_parts(stone.low_vertices, stone.low_faces)
+            if path is not None:
+                buffer = io.BytesIO()
+                np.savez(buffer, **{f"part_{i}": part for i, part in enumerate(parts)})
+                atomic_write_bytes(path, buffer.getvalue())
+        self._parts[key] = parts
+        return parts
+
+
+def _mesh_hash(stone: Stone) -> str:
+    digest = hashlib.blake2b(digest_size=8)
+    digest.update(np.ascontiguousarray(stone.low_vertices, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(stone.low_faces, dtype=np.int64).tobytes())
+    return digest.hexdigest()
 
 
 def physics_world(scene: Scene, parts: ConvexPartsCache, *, config: PhysicsConfig = PhysicsConfig()) -> PhysicsWorld:
@@ -37,14 +77,139 @@ def physics_world(scene: Scene, parts: ConvexPartsCache, *, config: PhysicsConfi
 
 
 def check_candidates(
-    world: PhysicsWorld, stones: Sequence[Stone], stone_index: np.ndarray, T_world_stone: np.ndarray, parts: ConvexPartsCache
+    world: PhysicsWorld,
+    stones: Sequence[Stone],
+    stone_index: np.ndarray,
+    T_world_stone: np.ndarray,
+    parts: ConvexPartsCache,
+    *,
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
 ) -> list[DropResult]:
-    """Drop each candidate (stone ``stones[stone_index[i]]`` at ``T_world_stone[i]``) in ``world``."""
-    bodies = {}
-    results = []
-    for index, T in zip(np.asarray(stone_index), np.asarray(T_world_stone)):
-        stone = stones[int(index)]
-        if stone.id not in bodies:
-            bodies[stone.id] = RigidBody.from_stone(stone, np.eye(4), convex_parts=parts(stone))
-        results.append(world.drop(bodies[stone.id].with_pose(T)))
+    """Drop each candidate (stone ``stones[stone_index[i]]`` at ``T_world_stone[i]``) in ``world``.
+
+    ``workers`` > 1 spreads the drops over processes (each rebuilds the world from its inputs);
+    the results are the same as in one process, in input order. ``progress`` gets (done, total).
+    """
+    stone_index = np.asarray(stone_index, dtype=np.int64)
+    T_world_stone = np.asarray(T_world_stone, dtype=float)
+    if stone_index.ndim != 1 or T_world_stone.shape != (len(stone_index), 4, 4):
+        raise InputError(f"stone_index must be (N,) and T_world_stone (N, 4, 4), got {stone_index.shape} and {T_world_stone.shape}")
+    if workers < 1:
+        raise InputError(f"workers must be >= 1, got {workers}")
+    bodies = {int(i): RigidBody.from_stone(stones[int(i)], np.eye(4), convex_parts=parts(stones[int(i)]))
+              for i in np.unique(stone_index)}
+    count = len(stone_index)
+    size = max(1, min(_DROP_CHUNK, -(-count // workers)))
+    chunks = [np.arange(start, min(start + size, count)) for start in range(0, count, size)]
+    jobs = [(stone_index[c], T_world_stone[c]) for c in chunks]
+    results: list[DropResult] = []
+    if workers == 1 or len(chunks) <= 1:
+        for job in jobs:
+            results.extend(_drop_chunk(*job, world=world, bodies=bodies))
+            if progress is not None:
+                progress(len(results), count)
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(chunks), os.cpu_count() or 1), initializer=_init_worker,
+                                 initargs=(world, bodies)) as pool:
+            for chunk_results in pool.map(_drop_chunk_in_worker, jobs):
+                results.extend(chunk_results)
+                if progress is not None:
+                    progress(len(results), count)
     return results
+
+
+_DROP_CHUNK = 250
+"""Drops sent to a worker at a time."""
+
+_WORKER_STATE: dict = {}
+
+
+def _init_worker(world: PhysicsWorld, bodies: dict[int, RigidBody]) -> None:
+    _WORKER_STATE.update(world=world, bodies=bodies)
+
+
+def _drop_chunk_in_worker(job: tuple[np.ndarray, np.ndarray]) -> list[DropResult]:
+    return _drop_chunk(*job, **_WORKER_STATE)
+
+
+def _drop_chunk(stone_index: np.ndarray, T_world_stone: np.ndarray, *, world: PhysicsWorld,
+                bodies: dict[int, RigidBody]) -> list[DropResult]:
+    return [world.drop(bodies[int(i)].with_pose(T)) for i, T in zip(stone_index, T_world_stone)]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CheckedCandidates:
+    """The top candidates of a registration-and-simulation sequence, best RMSE first."""
+
+    seed_index: np.ndarray
+    """(K,) int64: which input seed each candidate came from."""
+    stone_index: np.ndarray
+    """(K,) int64: into the stones."""
+    T_world_stone: np.ndarray
+    """(K, 4, 4) the registered pose that was dropped last (pass 2's if the candidate got there)."""
+    rmse_m: np.ndarray
+    """(K,) foot-point RMSE of that registration."""
+    survived: np.ndarray
+    """(K,) bool: the drop of that pose survived."""
+    passes: np.ndarray
+    """(K,) int8: 1 or 2, the pass whose result this is."""
+    drops: tuple[DropResult, ...]
+    """The physics result of that drop."""
+
+    def __len__(self) -> int:
+        return len(self.seed_index)
+
+
+def register_and_check(
+    stones: Sequence[Stone],
+    stone_index: np.ndarray,
+    T_world_stone: np.ndarray,
+    space: SearchSpace,
+    world: PhysicsWorld,
+    parts: ConvexPartsCache,
+    *,
+    top: int = 5_000,
+    passes: int = 2,
+    config: RegistrationConfig = RegistrationConfig(),
+    samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    workers: int = 1,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> CheckedCandidates:
+    """TICR on every seed, the top ``top`` by RMSE through physics, repeated ``passes`` times
+    (module docstring). ``progress`` gets (stage, done, total)."""
+    if passes not in (1, 2):
+        raise InputError(f"passes must be 1 or 2, got {passes}")
+    if top < 1:
+        raise InputError(f"top must be >= 1, got {top}")
+
+    def report(stage: str) -> Callable[[int, int], None] | None:
+        return None if progress is None else (lambda done, total: progress(stage, done, total))
+
+    stone_index = np.asarray(stone_index, dtype=np.int64)
+    first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, workers=workers,
+                           progress=report("registration 1"))
+    ranked = first.ranked()
+    chosen = ranked[np.isfinite(first.rmse_m[ranked])][:top]
+    poses = first.T_world_stone[chosen]
+    rmse = first.rmse_m[chosen]
+    drops = check_candidates(world, stones, stone_index[chosen], poses, parts, workers=workers, progress=report("physics 1"))
+    survived = np.array([d.survived for d in drops], dtype=bool)
+    pass_of = np.ones(len(chosen), dtype=np.int8)
+    if passes == 2:
+        again = np.flatnonzero(~survived & np.array([d.reason != "unstable" for d in drops], dtype=bool))
+        if len(again):
+            restart = np.array([drops[k].T_world_body_final for k in again])
+            second = register_batch(stones, stone_index[chosen[again]], restart, space, config=config, samples=samples,
+                                    workers=workers, progress=report("registration 2"))
+            redrops = check_candidates(world, stones, stone_index[chosen[again]], second.T_world_stone, parts,
+                                       workers=workers, progress=report("physics 2"))
+            poses[again] = second.T_world_stone
+            rmse[again] = second.rmse_m
+            survived[again] = [d.survived for d in redrops]
+            pass_of[again] = 2
+            drops = list(drops)
+            for k, d in zip(again, redrops):
+                drops[k] = d
+    return CheckedCandidates(seed_index=chosen, stone_index=stone_index[chosen], T_world_stone=poses, rmse_m=rmse,
+                             survived=survived, passes=pass_of, drops=tuple(drops))

@@ -5,7 +5,7 @@ points p_i are registered onto their foot points q_i on the boundary of the free
 (inside M_b, outside the rigid objects M_r). Each iteration:
 
 1. the static-equilibrium test of Eq. 7 on the contact subset H (points within d_c of a rigid
-   object, 0.1 m voxel subsample);
+   object, or inside one; 0.1 m voxel subsample);
 2. one linearised point-to-plane step (Eq. 9: T(p) ~ p + a x (p - c) + t, rotation a about the
    centroid c) solved as a small QP: minimise sum psi_i^2 [(T(p_i) - q_i) . n_q,i]^2 over J
    (compatible normals, within d_i) with psi = 1 on rigid foot points and 0.5 on the others;
@@ -15,24 +15,47 @@ points p_i are registered onto their foot points q_i on the boundary of the free
 3. converged when the pose error (Eq. 12-14) between iterations is below (1e-4, 1e-4), or after
    n_iter = 50 iterations.
 
+The step's constraints are linearised and bounded by a trust region, so they can contradict each
+other (a stone wedged between two others cannot leave both in one step). The step then gives
+up the forced rotation about omega first; if the rows still contradict, they become soft
+constraints (DAQP): their least-squares violation is minimised first, with the wall rows
+weighted by psi = 0.5 so that non-penetration prevails, and the fit second.
+
 ICP is the same code path with neither the equilibrium test nor the constraints (the baseline
-the paper compares against). Distances and normals come from grid distance fields built once per
-planning iteration (`SearchSpace`), not from mesh queries.
+the paper compares against), psi = 1 on every matched point and the same trust region.
+
+Performance (ARCHITECTURE.md): distances and normals come from grid distance fields built once
+per planning iteration (`SearchSpace`), never from mesh queries; candidates are registered in
+batches, every array operation vectorised across the batch, so that only the two small
+per-candidate solves (the 6-row NNLS of Eq. 7 and the 6-variable QP of Eq. 8, both tens of
+microseconds in C) run in a Python loop; batches can be spread over processes.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from drystone.geometry.distance_field import DistanceField
+from drystone.errors import InputError
+from drystone.geometry.distance_field import DistanceField, sample_together
 from drystone.geometry.sampling import sample_surface
-from drystone.geometry.transforms import make_transform, pose_error, rotation_about_axis, transform_points, rotate_vectors
-from drystone.planning.equilibrium import EquilibriumConfig, static_equilibrium, voxel_subsample
+from drystone.geometry.transforms import transform_points
+from drystone.planning.equilibrium import EquilibriumConfig, equilibria_of_groups, voxel_subsample_groups
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallTarget
 from drystone.stones.record import Stone
+
+METHODS = ("ticr", "icp")
+
+STOP_REASONS = ("converged", "iterations", "stalled", "stuck", "lost")
+"""Why registration of a candidate stopped, by code: the pose error between iterations fell below
+the convergence threshold; n_iter was reached; the pose stopped changing without converging
+(RegistrationConfig.stall_window); TICR could not reduce a penetration (stuck_iterations); no
+sample point had a foot point within d_i."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,8 +72,11 @@ class RegistrationConfig:
     """Pose error (position m, sin of angle) between iterations below which registration stops (paper)."""
     match_distance_m: float = 0.3
     """d_i: foot points farther than this from their sample point are ignored."""
-    contact_distance_m: float = 0.02
-    """d_c: sample points this close to a rigid object are contacts."""
+    contact_distance_m: float = 0.01
+    """d_c: sample points this close to a rigid object (or inside it) are contacts. The paper
+    gives no value; 1 cm measured better than 2 cm here (benchmarks/registration.py: 26 % versus
+    22 % of 400 seeds survive physics): a stone "resting" on supports 2 cm away still tilts past
+    the physics check's 2 degrees as it settles onto them."""
     penetration_allowance_m: float = 0.1
     """d_p: how far a stone may reach past the designed wall surface (paper)."""
     rigid_weight: float = 1.0
@@ -63,6 +89,23 @@ class RegistrationConfig:
     """Trust region of one linearised step: translation."""
     max_step_rad: float = 0.1
     """Trust region of one linearised step: rotation."""
+    max_escape_step_m: float = 0.15
+    """TICR: while a candidate penetrates a rigid object by more than max_step_m, its translation
+    step may be as long as the penetration, up to this (a seed sunk 20 cm into its neighbours
+    gets out in two steps instead of five)."""
+    batch_size: int = 256
+    """Candidates registered together (memory grows as batch_size x max_sample_points)."""
+    stall_window: int = 5
+    """A candidate whose pose comes back within ``stall_tolerance`` of its pose 2 to this many
+    iterations before has stalled (cycling between constraints with steps above the convergence
+    threshold, or creeping): it stops, not converged. Not in the paper, which runs such
+    candidates to n_iter."""
+    stall_tolerance: tuple[float, float] = (2e-3, 2e-3)
+    """(metres, sin of angle): the pose error over ``stall_window`` iterations that counts as stalled."""
+    stuck_iterations: int = 5
+    """TICR gives up a candidate that still penetrates a rigid object by more than d_c and has
+    not reduced its deepest penetration for this many iterations (a wedged stone: the final
+    result reports its penetration, and it fails the physics check)."""
     equilibrium: EquilibriumConfig = field(default_factory=EquilibriumConfig)
 
 
@@ -74,18 +117,21 @@ class SearchSpace:
     """Signed distance to M_b (negative inside)."""
     rigid: DistanceField
     """Signed distance to M_r (negative inside the ground or a placed stone)."""
+    rigid_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(M, 3) world frame: the placed stones' low-resolution mesh vertices. The sample points of a
+    candidate miss a neighbour's corner that pokes into the candidate between them; these points
+    are tested against the candidate's own distance field (non-penetration in both directions)."""
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For (N, 3) points: signed distance to the free space's boundary (positive outside it),
         its outward unit normal n_q, and whether the nearest boundary is a rigid object."""
-        d_wall, g_wall = self.wall.sample(points)
-        d_rigid, g_rigid = self.rigid.sample(points)
+        (d_wall, g_wall), (d_rigid, g_rigid) = sample_together((self.wall, self.rigid), points)
         # Free space = M_b minus M_r: d = max(d_wall, -d_rigid). Where M_b's bottom lies on the
         # ground the two tie; the ground wins (zero penetration, not the wall's allowance d_p).
         on_rigid = -d_rigid >= d_wall - self.wall.spacing_m
         distance = np.where(on_rigid, -d_rigid, d_wall)
         gradient = np.where(on_rigid[:, None], -g_rigid, g_wall)
-        norm = np.linalg.norm(gradient, axis=1, keepdims=True)
+        norm = np.sqrt(np.einsum("ij,ij->i", gradient, gradient))[:, None]
         return distance, gradient / np.maximum(norm, 1e-12), on_rigid
 
 
@@ -116,9 +162,11 @@ def search_space(wall: WallTarget, scene: Scene, *, spacing_m: float = 0.05, mar
             values, _ = field_.sample(local[near])
             d_rigid[near] = np.minimum(d_rigid[near], values)
     shape = tuple(counts)
+    rigid_points = [transform_points(p.T_world_stone, p.stone.low_vertices) for p in scene.placed]
     return SearchSpace(
         wall=DistanceField(origin=lower, spacing_m=spacing_m, values=d_wall.reshape(shape)),
         rigid=DistanceField(origin=lower, spacing_m=spacing_m, values=d_rigid.reshape(shape)),
+        rigid_points=np.concatenate(rigid_points) if rigid_points else np.zeros((0, 3)),
     )
 
 
@@ -132,13 +180,57 @@ class RegistrationResult:
     """Pose change fell below the convergence threshold before n_iter."""
     iterations: int
     rmse_m: float
-    """Foot-point RMSE over the matched points J at the final pose."""
+    """Foot-point RMSE over the matched points J at the final pose (inf if none matched)."""
     in_equilibrium: bool
     """Eq. 7 at the final pose."""
     penetration_m: float
     """Deepest sample point inside a rigid object at the final pose (0 if none)."""
     contacts: int
     """Contact points (after voxel subsampling) at the final pose."""
+    stop_reason: str
+    """One of STOP_REASONS."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RegistrationBatch:
+    """Registered candidates, one entry per input pose, in input order (see :meth:`ranked`)."""
+
+    T_world_stone: np.ndarray
+    """(N, 4, 4) final poses."""
+    converged: np.ndarray
+    """(N,) bool: the pose change fell below the convergence threshold before n_iter."""
+    iterations: np.ndarray
+    """(N,) int64: iterations run."""
+    rmse_m: np.ndarray
+    """(N,) foot-point RMSE over the matched points J at the final pose (inf if none matched)."""
+    in_equilibrium: np.ndarray
+    """(N,) bool: Eq. 7 at the final pose."""
+    penetration_m: np.ndarray
+    """(N,) deepest sample point inside a rigid object at the final pose (0 if none)."""
+    contacts: np.ndarray
+    """(N,) int64: contact points (after voxel subsampling) at the final pose."""
+    stop_reason: np.ndarray
+    """(N,) int8: index into STOP_REASONS."""
+
+    def __len__(self) -> int:
+        return len(self.rmse_m)
+
+    def __getitem__(self, index: int) -> RegistrationResult:
+        return RegistrationResult(
+            T_world_stone=self.T_world_stone[index], converged=bool(self.converged[index]),
+            iterations=int(self.iterations[index]), rmse_m=float(self.rmse_m[index]),
+            in_equilibrium=bool(self.in_equilibrium[index]), penetration_m=float(self.penetration_m[index]),
+            contacts=int(self.contacts[index]), stop_reason=STOP_REASONS[int(self.stop_reason[index])],
+        )
+
+    def ranked(self, *, max_penetration_m: float = 0.01) -> np.ndarray:
+        """(N,) indices by increasing foot-point RMSE (paper: "sorted by the foot-point distance
+        RMSE"; the top n_top go to the physics check), the candidates that still penetrate a
+        rigid object by more than ``max_penetration_m`` after all of them: the paper's TICR
+        never leaves a penetration, so its ranking is among penetration-free poses (a stone sunk
+        into its neighbours has many foot points close by and a deceptively small RMSE). Ties
+        keep input order."""
+        return np.lexsort((self.rmse_m, self.penetration_m > max_penetration_m))
 
 
 def stone_samples(stone: Stone, *, config: RegistrationConfig = RegistrationConfig(), seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -146,19 +238,6 @@ def stone_samples(stone: Stone, *, config: RegistrationConfig = RegistrationConf
     count = int(np.clip(np.ceil(config.sample_density_per_m2 * stone.mass.surface_area_m2), 50, config.max_sample_points))
     points, normals, _ = sample_surface(stone.vertices, stone.faces, count, rng=np.random.default_rng(seed))
     return points, normals
-
-
-def _solve_step(rows: np.ndarray, residual: np.ndarray, weights: np.ndarray, G: np.ndarray, h: np.ndarray,
-                lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
-    """min sum w^2 (residual + rows x)^2 s.t. G x <= h, lower <= x <= upper (daqp)."""
-    import qpsolvers
-
-    weighted = rows * weights[:, None]
-    P = 2.0 * weighted.T @ weighted + 1e-9 * np.eye(rows.shape[1])
-    q = 2.0 * weighted.T @ (residual * weights)
-    if len(G) == 0:
-        G, h = None, None
-    return qpsolvers.solve_qp(P, q, G, h, lb=lower, ub=upper, solver="daqp")
 
 
 def register(
@@ -170,94 +249,440 @@ def register(
     config: RegistrationConfig = RegistrationConfig(),
     samples: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> RegistrationResult:
-    """Register ``stone`` from ``T_world_stone`` into the search space by TICR or plain ICP."""
-    if method not in ("ticr", "icp"):
+    """Register one ``stone`` from ``T_world_stone`` into the search space by TICR or plain ICP
+    (:func:`register_batch` with one candidate)."""
+    batch = register_batch([stone], np.zeros(1, dtype=np.int64), np.asarray(T_world_stone, dtype=float)[None], space,
+                           method=method, config=config, samples=None if samples is None else [samples])
+    return batch[0]
+
+
+def register_batch(
+    stones: Sequence[Stone],
+    stone_index: np.ndarray,
+    T_world_stone: np.ndarray,
+    space: SearchSpace,
+    *,
+    method: str = "ticr",
+    config: RegistrationConfig = RegistrationConfig(),
+    samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> RegistrationBatch:
+    """Register many candidates: stone ``stones[stone_index[i]]`` from pose ``T_world_stone[i]``.
+
+    Args:
+        stones: the inventory the candidates draw from.
+        stone_index: (N,) int, into ``stones``.
+        T_world_stone: (N, 4, 4) seed poses (e.g. :class:`~drystone.planning.seeding.Seeds`).
+        space: the search space's fields, built once per planning iteration.
+        method: "ticr" or "icp" (the baseline).
+        samples: per stone of ``stones``, its (P, 3) sample points and normals, stone frame
+            (default :func:`stone_samples`).
+        workers: processes to spread the batches over (1: this process; each worker receives
+            the search space once).
+        progress: called with (candidates done, total) after each batch.
+
+    Returns:
+        The registered candidates in input order.
+    """
+    if method not in METHODS:
         raise ValueError(f"method must be 'ticr' or 'icp', got {method!r}")
+    stone_index = np.asarray(stone_index, dtype=np.int64)
+    T_world_stone = np.asarray(T_world_stone, dtype=float)
+    if stone_index.ndim != 1 or T_world_stone.shape != (len(stone_index), 4, 4):
+        raise InputError(f"stone_index must be (N,) and T_world_stone (N, 4, 4), got {stone_index.shape} and {T_world_stone.shape}")
+    if len(stone_index) and (stone_index.min() < 0 or stone_index.max() >= len(stones)):
+        raise InputError(f"stone_index must lie in [0, {len(stones)}), got values in [{stone_index.min()}, {stone_index.max()}]")
+    if samples is not None and len(samples) != len(stones):
+        raise InputError(f"samples must hold one (points, normals) pair per stone ({len(stones)}), got {len(samples)}")
+    if workers < 1:
+        raise InputError(f"workers must be >= 1, got {workers}")
+    count = len(stone_index)
+    if samples is None:
+        used = set(np.unique(stone_index).tolist())
+        samples = [stone_samples(stones[i], config=config) if i in used else (np.zeros((0, 3)), np.zeros((0, 3)))
+                   for i in range(len(stones))]
+    points, normals, valid = _pad_samples(samples)
+    inventory = _Inventory(points=points, normals=normals, valid=valid,
+                           length_scale_m=np.array([0.5 * float(s.form.dimensions_m[0]) for s in stones]),
+                           fields=tuple(s.distance_field for s in stones))
+
+    out = _empty_batch(count)
+    chunks = [np.arange(start, min(start + config.batch_size, count)) for start in range(0, count, config.batch_size)]
+    jobs = [(stone_index[c], T_world_stone[c]) for c in chunks]
     ticr = method == "ticr"
-    points_stone, normals_stone = samples if samples is not None else stone_samples(stone, config=config)
-    T = np.array(T_world_stone, dtype=float)
-    phi = config.min_rotation_rad
-    previous_axis = None
-    converged = False
-    iteration = 0
-    for iteration in range(1, config.max_iterations + 1):
-        p = transform_points(T, points_stone)
-        n_p = rotate_vectors(T, normals_stone)
-        c = T[:3, 3]
-        d, n_q, on_rigid = space.query(p)
-        matched = (np.einsum("ij,ij->i", n_p, n_q) >= 0) & (np.abs(d) <= config.match_distance_m)
-        rows = np.hstack([np.cross(p - c, n_q), n_q])  # d(residual)/d(a, t), Eq. 9
-        weights = np.where(on_rigid, config.rigid_weight, config.surface_weight) if ticr else np.ones(len(d))
+    done = 0
+    if workers == 1 or len(chunks) <= 1:
+        results = (_register_chunk(*job, inventory=inventory, space=space, ticr=ticr, config=config) for job in jobs)
+        for chunk, result in zip(chunks, results):
+            _store(out, chunk, result)
+            done += len(chunk)
+            if progress is not None:
+                progress(done, count)
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(chunks), os.cpu_count() or 1), initializer=_init_worker,
+                                 initargs=(inventory, space, ticr, config)) as pool:
+            for chunk, result in zip(chunks, pool.map(_register_chunk_in_worker, jobs)):
+                _store(out, chunk, result)
+                done += len(chunk)
+                if progress is not None:
+                    progress(done, count)
+    return RegistrationBatch(**out)
 
-        axis = None
-        if ticr:
-            contact = on_rigid & (np.abs(d) <= config.contact_distance_m)
-            if contact.any():
-                cp, cn = voxel_subsample(p[contact], -n_q[contact], config.equilibrium.contact_voxel_m)
-                balance = static_equilibrium(cp, cn, stone.mass.mass_kg, c, config=config.equilibrium,
-                                             length_scale_m=0.5 * float(stone.form.dimensions_m[0]))
-                if not balance.ok and np.linalg.norm(balance.rotation_axis) > 0:
-                    axis = balance.rotation_axis
-                    if previous_axis is not None and axis @ previous_axis < 0:
-                        phi *= 0.5  # omega reversed: halve the forced rotation (paper)
-                    previous_axis = axis
 
-        use = matched
-        if ticr:
-            near = np.abs(d) <= config.match_distance_m
-            rigid_rows = near & on_rigid  # Eq. 8: zero penetration into rigid objects
-            wall_rows = near & ~on_rigid  # and at most d_p past the wall surface
-            G = np.vstack([rows[rigid_rows], rows[wall_rows]])
-            h = np.concatenate([np.maximum(-d[rigid_rows], -config.max_step_m),
-                                np.maximum(config.penetration_allowance_m - d[wall_rows], -config.max_step_m)])
-        else:
-            G, h = np.zeros((0, 6)), np.zeros(0)
-        lower = np.r_[np.full(3, -config.max_step_rad), np.full(3, -config.max_step_m)]
-        upper = -lower
-        if axis is not None:
-            # Rotation only about omega, by at least phi: x = (s omega, t) with phi <= s.
-            reduce = np.zeros((6, 4))
-            reduce[:3, 0] = axis
-            reduce[3:, 1:] = np.eye(3)
-            step = _solve_step(rows[use] @ reduce, d[use], weights[use], G @ reduce if len(G) else G, h,
-                               np.r_[min(phi, config.max_step_rad), lower[3:]], np.r_[config.max_step_rad, upper[3:]])
-            if step is not None:
-                step = reduce @ step
-        else:
-            step = _solve_step(rows[use], d[use], weights[use], G, h, lower, upper)
-        if step is None:  # infeasible constraints: take the unconstrained step toward the targets
-            step = _solve_step(rows[use], d[use], weights[use], np.zeros((0, 6)), np.zeros(0), lower, upper)
-            if step is None:
-                break
-        a, t = step[:3], step[3:]
-        angle = float(np.linalg.norm(a))
-        R = rotation_about_axis(a, angle) if angle > 0 else np.eye(3)
-        delta = make_transform(R, c + t - R @ c)  # rotate about the centroid, then translate
-        T_next = delta @ T
-        position_change, orientation_change = pose_error(T_next, T)
-        T = T_next
-        if position_change < config.convergence[0] and orientation_change < config.convergence[1]:
-            converged = True
+@dataclass(frozen=True, kw_only=True)
+class _Inventory:
+    """What registration needs of each stone, stacked: samples padded to one width."""
+
+    points: np.ndarray
+    """(S, P, 3) sample points, stone frames."""
+    normals: np.ndarray
+    """(S, P, 3) their outward normals."""
+    valid: np.ndarray
+    """(S, P) bool: real samples (the rest is padding)."""
+    length_scale_m: np.ndarray
+    """(S,) L of Eq. 7's torque weighing: half the stone's longest dimension."""
+    fields: tuple[DistanceField, ...]
+    """The stones' own distance fields (from digitization), stone frames."""
+
+
+_WORKER_STATE: dict = {}
+
+
+def _init_worker(inventory: _Inventory, space: SearchSpace, ticr: bool, config: RegistrationConfig) -> None:
+    _WORKER_STATE.update(inventory=inventory, space=space, ticr=ticr, config=config)
+
+
+def _register_chunk_in_worker(job: tuple) -> dict[str, np.ndarray]:
+    return _register_chunk(*job, **_WORKER_STATE)
+
+
+def _empty_batch(count: int) -> dict[str, np.ndarray]:
+    return dict(T_world_stone=np.zeros((count, 4, 4)), converged=np.zeros(count, bool), iterations=np.zeros(count, np.int64),
+                rmse_m=np.zeros(count), in_equilibrium=np.zeros(count, bool), penetration_m=np.zeros(count),
+                contacts=np.zeros(count, np.int64), stop_reason=np.zeros(count, np.int8))
+
+
+def _store(out: dict[str, np.ndarray], chunk: np.ndarray, result: dict[str, np.ndarray]) -> None:
+    for key, value in result.items():
+        out[key][chunk] = value
+
+
+def _pad_samples(samples: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stack per-stone samples into (S, P_max, 3) points and normals and a (S, P_max) validity mask."""
+    width = max((len(p) for p, _ in samples), default=1)
+    points = np.zeros((len(samples), width, 3))
+    normals = np.zeros((len(samples), width, 3))
+    normals[..., 2] = 1.0  # padding: any unit normal, masked out everywhere
+    valid = np.zeros((len(samples), width), dtype=bool)
+    for i, (p, n) in enumerate(samples):
+        points[i, : len(p)] = p
+        normals[i, : len(p)] = n
+        valid[i, : len(p)] = True
+    return points, normals, valid
+
+
+@dataclass(frozen=True)
+class _Foot:
+    """Sample points of a batch at its current poses and their foot points, all (B, P, ...)."""
+
+    p: np.ndarray
+    """(B, P, 3) sample points, world frame."""
+    d: np.ndarray
+    """(B, P) signed distance to the free space's boundary (positive outside it)."""
+    n_q: np.ndarray
+    """(B, P, 3) outward normal of the free space at the foot point."""
+    on_rigid: np.ndarray
+    """(B, P) the foot point is on a rigid object."""
+    matched: np.ndarray
+    """(B, P) in J: compatible normals and within d_i."""
+    contact: np.ndarray
+    """(B, P) a rigid foot point within d_c (or the point is inside the object)."""
+
+
+def _foot_points(T: np.ndarray, points: np.ndarray, normals: np.ndarray, valid: np.ndarray, space: SearchSpace,
+                 config: RegistrationConfig) -> _Foot:
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    Rt = R.transpose(0, 2, 1)
+    p = np.matmul(points, Rt) + t[:, None, :]
+    n_p = np.matmul(normals, Rt)
+    d, n_q, on_rigid = space.query(p.reshape(-1, 3))
+    d, n_q, on_rigid = d.reshape(valid.shape), n_q.reshape(p.shape), on_rigid.reshape(valid.shape)
+    within = valid & (np.abs(d) <= config.match_distance_m)
+    matched = within & (np.einsum("bpi,bpi->bp", n_p, n_q) >= 0)
+    contact = valid & on_rigid & (d >= -config.contact_distance_m) & (d <= config.match_distance_m)
+    return _Foot(p=p, d=d, n_q=n_q, on_rigid=on_rigid, matched=matched, contact=contact)
+
+
+def _equilibria(foot: _Foot, centroids: np.ndarray, length_scale_m: np.ndarray,
+                config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 7 for each candidate of a batch: (B,) in equilibrium, (B, 3) omega (zeros when balanced
+    or without contact) and (B,) contact count after the voxel subsample."""
+    group, point = np.nonzero(foot.contact)
+    cp, cn, cg = voxel_subsample_groups(foot.p[group, point], -foot.n_q[group, point], group, config.equilibrium.contact_voxel_m)
+    ok, axes = equilibria_of_groups(cp, cn, cg, centroids, length_scale_m, config.equilibrium)
+    return ok, axes, np.bincount(cg, minlength=len(centroids))
+
+
+def _qp(H: np.ndarray, f: np.ndarray, A: np.ndarray, upper_A: np.ndarray, lower: np.ndarray, upper: np.ndarray, *,
+        soft: bool) -> tuple[np.ndarray | None, bool]:
+    """argmin 1/2 x'Hx + f'x s.t. A x <= upper_A, lower <= x <= upper (daqp).
+
+    Returns (x, every row of A satisfied). With ``soft`` the rows of A may be violated, at a cost
+    that dominates the objective (the least-squares violation is found first); the bounds never
+    are. Without it, x is None when the rows cannot all hold."""
+    import daqp
+
+    n = len(f)
+    bu = np.concatenate([upper, upper_A])
+    bl = np.concatenate([lower, np.full(len(upper_A), -1e30)])
+    sense = np.zeros(n + len(upper_A), dtype=np.int32)
+    if soft:
+        sense[n:] = 8  # DAQP: soft constraint
+    x, _, exitflag, _ = daqp.solve(H, f, np.ascontiguousarray(A), bu, bl, sense)
+    if exitflag < 1:
+        return None, False
+    return np.asarray(x), exitflag == 1
+
+
+def _step(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray, row_points: np.ndarray, axis: np.ndarray | None,
+          phi: float, step_m: float, config: RegistrationConfig) -> np.ndarray:
+    """One constrained step x = (a, t) of Eq. 8: A x <= b (soft if they contradict), the trust
+    region (``step_m`` of translation, max_step_rad of rotation), and with ``axis`` the rotation
+    about omega by at least phi if that keeps A x <= b. ``row_points`` (M, 3) are the points of
+    the rows.
+
+    Most rows are far from active; they are added only once a solution violates them
+    (constraint generation), starting from the rows with the least slack."""
+    upper = np.r_[np.full(3, config.max_step_rad), np.full(3, step_m)]
+    reduce = None
+    if axis is not None:
+        # Rotation only about omega, by at least phi: x = (s omega, t) with phi <= s.
+        reduce = np.zeros((6, 4))
+        reduce[:3, 0] = axis
+        reduce[3:, 1:] = np.eye(3)
+    taken = b <= _INITIAL_SLACK_M
+    rows = np.flatnonzero(taken)
+    for _ in range(_CONSTRAINT_ROUNDS):
+        if reduce is not None:
+            x, feasible = _qp(reduce.T @ H @ reduce, reduce.T @ f, A[rows] @ reduce, b[rows],
+                              np.r_[min(phi, config.max_step_rad), -upper[3:]], np.r_[config.max_step_rad, upper[3:]], soft=False)
+            if feasible:
+                x = reduce @ x
+            else:
+                reduce = None  # give up the forced rotation, keep the rows found so far
+        if reduce is None:
+            x, feasible = _qp(H, f, A[rows], b[rows], -upper, upper, soft=False)
+            if not feasible:
+                # The rows contradict: least violation (soft rows), on one row per voxel (the
+                # one demanding most), which keeps the soft problem small.
+                soft_rows = _one_per_voxel(rows, b, row_points, _SOFT_VOXEL_M)
+                x, _ = _qp(H, f, A[soft_rows], b[soft_rows], -upper, upper, soft=True)
+                return np.zeros(6) if x is None else x
+        violated = (A @ x - b > _ROW_TOLERANCE_M) & ~taken
+        if not violated.any():
             break
+        taken |= violated
+        rows = np.flatnonzero(taken)
+    return x
 
-    p = transform_points(T, points_stone)
-    d, n_q, on_rigid = space.query(p)
-    n_p = rotate_vectors(T, normals_stone)
-    matched = (np.einsum("ij,ij->i", n_p, n_q) >= 0) & (np.abs(d) <= config.match_distance_m)
-    contact = on_rigid & (np.abs(d) <= config.contact_distance_m)
-    in_equilibrium, contacts = False, 0
-    if contact.any():
-        cp, cn = voxel_subsample(p[contact], -n_q[contact], config.equilibrium.contact_voxel_m)
-        contacts = len(cp)
-        in_equilibrium = static_equilibrium(cp, cn, stone.mass.mass_kg, T[:3, 3], config=config.equilibrium,
-                                            length_scale_m=0.5 * float(stone.form.dimensions_m[0])).ok
-    rigid_depth = d[on_rigid]
-    return RegistrationResult(
-        T_world_stone=T,
-        converged=converged,
-        iterations=iteration,
-        rmse_m=float(np.sqrt(np.mean(d[matched] ** 2))) if matched.any() else float("inf"),
-        in_equilibrium=in_equilibrium,
-        penetration_m=float(max(rigid_depth.max(), 0.0)) if len(rigid_depth) else 0.0,
-        contacts=contacts,
-    )
+
+def _one_per_voxel(rows: np.ndarray, b: np.ndarray, points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Of ``rows``, the one with the smallest bound b (most demanding) in each voxel of its point."""
+    cells = np.floor(points[rows] / voxel_m).astype(np.int64)
+    order = np.lexsort((b[rows], cells[:, 2], cells[:, 1], cells[:, 0]))
+    sorted_cells = cells[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+    return rows[order[first]]
+
+
+_SOFT_VOXEL_M = 0.1
+"""Voxel of the soft rows' subsample (the contact voxel of Eq. 7)."""
+_INITIAL_SLACK_M = 0.01
+"""Rows with at most this slack at the current pose start the constraint generation."""
+_ROW_TOLERANCE_M = 1e-4
+"""A row violated by more than this is added to the next round."""
+_CONSTRAINT_ROUNDS = 4
+"""Rounds of constraint generation (the last solution is taken if rows are still violated)."""
+_PENETRATION_PROGRESS_M = 1e-3
+"""A reduction of the deepest penetration by less than this is no progress (stuck_iterations)."""
+"""Rounds of constraint generation (the last solution is taken if rows are still violated)."""
+
+
+def _sin_angle(R: np.ndarray) -> np.ndarray:
+    """(B,) sin of the angle of each (B, 3, 3) rotation (Eq. 14: |w sin(theta)|)."""
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    return np.sqrt(np.einsum("bi,bi->b", w, w))
+
+
+def _rotations(a: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) rotations by |a_b| about a_b (Rodrigues), identity where a_b = 0."""
+    angle = np.sqrt(np.einsum("bi,bi->b", a, a))
+    k = a / np.maximum(angle, 1e-300)[:, None]
+    K = np.zeros((len(a), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    sin, cos = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + sin * K + (1.0 - cos) * (K @ K)
+
+
+def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField], stone_index: np.ndarray, T: np.ndarray,
+                  radius_m: np.ndarray, reach_m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Non-penetration rows for the rigid points near each candidate, against its own field.
+
+    The candidate at pose T has signed distance phi(q) at a rigid point q and outward gradient g
+    (world); a step x = (a, t) moves q relative to the stone by -(a x (q - c) + t), so phi' ~
+    phi - g . (a x (q - c) + t) >= 0 is the row [(q - c) x g, g] . x <= phi. For each candidate
+    (B poses T of stones ``stone_index``) returns (rows (K, 6), phi (K,), points (K, 3)) of the
+    points within ``reach_m`` of the stone (those a step can reach); fields are sampled once per
+    stone for all its candidates."""
+    c = T[:, :3, 3]
+    found = tree.query_ball_point(c, radius_m + reach_m)
+    counts = np.array([len(f) for f in found])
+    owner = np.repeat(np.arange(len(T)), counts)
+    q = rigid_points[np.concatenate([np.asarray(f, dtype=np.int64) for f in found])] if counts.sum() else np.zeros((0, 3))
+    local = np.einsum("ki,kij->kj", q - c[owner], T[owner, :3, :3])
+    phi = np.empty(len(q))
+    gradient = np.empty((len(q), 3))
+    stones = stone_index[owner]
+    for stone in np.unique(stones):
+        mine = stones == stone
+        phi[mine], gradient[mine] = fields[stone].sample(local[mine])
+    g = np.einsum("kij,kj->ki", T[owner, :3, :3], gradient)
+    rows = np.concatenate([np.cross(q - c[owner], g), g], axis=1)
+    near = phi <= reach_m[owner]
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    out = []
+    for b in range(len(T)):
+        keep = slice(bounds[b], bounds[b + 1])
+        mask = near[keep]
+        out.append((rows[keep][mask], phi[keep][mask], q[keep][mask]))
+    return out
+
+
+def _register_chunk(stone_index: np.ndarray, T0: np.ndarray, *, inventory: _Inventory, space: SearchSpace, ticr: bool,
+                    config: RegistrationConfig) -> dict[str, np.ndarray]:
+    """Register one batch of candidates: (B,) stones of ``inventory`` from (B, 4, 4) seed poses."""
+    from scipy.spatial import cKDTree
+
+    points, normals, valid = inventory.points[stone_index], inventory.normals[stone_index], inventory.valid[stone_index]
+    length_scale_m = inventory.length_scale_m[stone_index]
+    batch = len(T0)
+    T = T0.copy()
+    phi = np.full(batch, config.min_rotation_rad)
+    previous_axis = np.zeros((batch, 3))
+    active = np.ones(batch, dtype=bool)
+    converged = np.zeros(batch, dtype=bool)
+    iterations = np.zeros(batch, dtype=np.int64)
+    reason = np.full(batch, STOP_REASONS.index("iterations"), dtype=np.int8)
+    radius = np.sqrt((np.einsum("bpi,bpi->bp", points, points) * valid).max(axis=1))
+    # A point moves at most this far in one step (translation plus rotation about the centroid):
+    # only points that close to a boundary can reach it, so only they need a constraint row.
+    reach0 = config.max_step_rad * radius
+    penetration = np.zeros(batch)  # deepest penetration at the last iteration (both directions)
+    sin_convergence = config.convergence[1]
+    least_penetration = np.full(batch, np.inf)
+    least_penetration_iteration = np.zeros(batch, dtype=np.int64)
+    tree = cKDTree(space.rigid_points) if ticr and len(space.rigid_points) else None
+    history = [T.copy()]  # poses at the start of recent iterations, for the stall test
+
+    for iteration in range(1, config.max_iterations + 1):
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            break
+        iterations[idx] = iteration
+        step_m = np.full(batch, config.max_step_m)
+        if ticr:
+            step_m = np.clip(penetration, config.max_step_m, max(config.max_step_m, config.max_escape_step_m))
+        reach = step_m + reach0
+        foot = _foot_points(T[idx], points[idx], normals[idx], valid[idx], space, config)
+        c = T[idx, :3, 3]
+        rows = np.concatenate([np.cross(foot.p - c[:, None, :], foot.n_q), foot.n_q], axis=2)  # d(residual)/d(a, t), Eq. 9
+        if ticr:
+            weights = np.where(foot.on_rigid, config.rigid_weight, config.surface_weight) * foot.matched
+        else:
+            weights = foot.matched.astype(float)
+        weighted = rows * weights[..., None]
+        H = np.matmul(weighted.transpose(0, 2, 1), weighted) + 1e-9 * np.eye(6)
+        f = np.matmul(weighted.transpose(0, 2, 1), (weights * foot.d)[..., None])[..., 0]
+
+        steps = np.zeros((len(idx), 6))
+        if ticr:
+            balanced, axes, counts = _equilibria(foot, c, length_scale_m[idx], config)
+            has_axis = (counts > 0) & ~balanced & (np.abs(axes).sum(axis=1) > 0)
+            reversed_ = has_axis & (np.einsum("bi,bi->b", axes, previous_axis[idx]) < 0)
+            phi[idx[reversed_]] *= 0.5  # omega reversed: halve the forced rotation (paper)
+            previous_axis[idx[has_axis]] = axes[has_axis]
+            near = (foot.d >= -reach[idx, None]) & valid[idx] & (foot.d <= config.match_distance_m)
+            rigid_rows = near & foot.on_rigid  # zero penetration into rigid objects
+            wall_rows = near & ~foot.on_rigid & (foot.d >= config.penetration_allowance_m - reach[idx, None])  # at most d_p
+            reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, stone_index[idx], T[idx], radius[idx], reach[idx])
+                       if tree is not None else [(np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)))] * len(idx))
+            reverse_penetration = np.array([max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
+            for j, b in enumerate(idx):
+                r, w = rigid_rows[j], wall_rows[j]
+                reverse_rows, phi_q, q_near = reverse[j]
+                # Penetrating points must come out (within one step's reach); the wall rows are
+                # scaled by psi so that, where the rows contradict, the rigid ones prevail.
+                A = [rows[j, r], config.surface_weight * rows[j, w], reverse_rows]
+                bound = [np.maximum(-foot.d[j, r], -step_m[b]),
+                         config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[j, w], -step_m[b]),
+                         np.maximum(phi_q, -step_m[b])]
+                row_points = [foot.p[j, r], foot.p[j, w], q_near]
+                steps[j] = _step(H[j], f[j], np.concatenate(A), np.concatenate(bound), np.concatenate(row_points),
+                                 axes[j] if has_axis[j] else None, phi[b], step_m[b], config)
+        else:
+            empty = np.zeros((0, 6))
+            for j in range(len(idx)):
+                steps[j] = _step(H[j], f[j], empty, np.zeros(0), np.zeros((0, 3)), None, 0.0, config.max_step_m, config)
+
+        a, t = steps[:, :3], steps[:, 3:]
+        T[idx, :3, :3] = _rotations(a) @ T[idx, :3, :3]  # rotate about the centroid, then translate
+        T[idx, :3, 3] = c + t
+        # Eq. 12-14 between iterations: |t| and sin |a| (the centroid moves by t, turns by |a|).
+        angle = np.sqrt(np.einsum("bi,bi->b", a, a))
+        done = (np.sqrt(np.einsum("bi,bi->b", t, t)) < config.convergence[0]) & (np.sin(np.minimum(angle, np.pi / 2)) < sin_convergence)
+        lost = ~foot.matched.any(axis=1)  # nothing within d_i to register onto: no step was made
+        active[idx[lost]] = False
+        reason[idx[lost]] = STOP_REASONS.index("lost")
+        done &= ~lost
+        converged[idx[done]] = True
+        active[idx[done]] = False
+        reason[idx[done]] = STOP_REASONS.index("converged")
+        # Stalled: back (within stall_tolerance) at a pose of 2 to stall_window iterations ago,
+        # i.e. cycling between constraints (a 2-cycle is the common case) or creeping.
+        stalled = np.zeros(len(idx), dtype=bool)
+        for before in history[:-1]:
+            moved = np.linalg.norm(T[idx, :3, 3] - before[idx, :3, 3], axis=1)
+            turned = _sin_angle(T[idx, :3, :3] @ before[idx, :3, :3].transpose(0, 2, 1))
+            stalled |= (moved < config.stall_tolerance[0]) & (turned < config.stall_tolerance[1])
+        stalled &= active[idx]
+        active[idx[stalled]] = False
+        reason[idx[stalled]] = STOP_REASONS.index("stalled")
+        history.append(T.copy())
+        if len(history) > config.stall_window:
+            history.pop(0)
+        if ticr:
+            now = np.maximum(np.where(valid[idx] & foot.on_rigid, foot.d, 0.0).max(axis=1), reverse_penetration)
+            penetration[idx] = now
+            improved = now < least_penetration[idx] - _PENETRATION_PROGRESS_M
+            least_penetration[idx[improved]] = now[improved]
+            least_penetration_iteration[idx[improved]] = iteration
+            stuck = (now > config.contact_distance_m) & (
+                iteration - least_penetration_iteration[idx] >= config.stuck_iterations) & active[idx]
+            active[idx[stuck]] = False
+            reason[idx[stuck]] = STOP_REASONS.index("stuck")
+
+    foot = _foot_points(T, points, normals, valid, space, config)
+    in_equilibrium, _, contacts = _equilibria(foot, T[:, :3, 3], length_scale_m, config)
+    matched_count = foot.matched.sum(axis=1)
+    rmse = np.sqrt(np.where(foot.matched, foot.d**2, 0.0).sum(axis=1) / np.maximum(matched_count, 1))
+    rmse[matched_count == 0] = np.inf
+    penetration = np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1).clip(min=0.0)
+    if len(space.rigid_points):
+        tree = tree if tree is not None else cKDTree(space.rigid_points)
+        reverse = _reverse_rows(tree, space.rigid_points, inventory.fields, stone_index, T, radius, np.zeros(batch))
+        penetration = np.maximum(penetration, [max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
+    return dict(T_world_stone=T, converged=converged, iterations=iterations, rmse_m=rmse, in_equilibrium=in_equilibrium,
+                penetration_m=penetration, contacts=contacts, stop_reason=reason)
