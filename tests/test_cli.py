@@ -104,3 +104,16 @@ def test_wall_build_and_seed_planning(tmp_path, capsys):
     candidates = np.load(out / "candidates.npz")
     assert 0 < len(candidates["rmse_m"]) <= 20 and set(candidates["stone_ids"]) <= {"stone-0000", "stone-0001"}
     assert list((tmp_path / ".drystone-cache" / "convex").glob("stone-0000-*.npz"))
+    capsys.readouterr()
+    assert main(["plan", "--wall", design, "--inventory", db, "--seeds", "60", "--top", "20", "--passes", "1",
+                 "--workers", "1", "--out", str(tmp_path / "plan")]) in (0, 1)
+    record = json.loads((tmp_path / "plan" / "placements.json").read_text())
+    assert set(record) >= {"placements", "timings_s", "counts", "rejections"} and record["counts"]["seeds"] > 0
+    for placement in record["placements"]:
+        assert len(placement["quaternion_wxyz"]) == 4 and len(placement["T_world_stone"]) == 4
+    assert trimesh.load(tmp_path / "plan" / "plan.glb").geometry
+
+
+def test_plan_without_a_wall_is_a_clear_error(tmp_path, capsys):
+    assert main(["plan", "--db", str(tmp_path / "none.db")]) == 2
+    assert "--wall" in capsys.readouterr().err

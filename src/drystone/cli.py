@@ -293,7 +293,7 @@ def cmd_plan_register(args: argparse.Namespace) -> int:
         return 1
     seeds = seed_candidates(wall, rim, stones, seed=args.seed, config=SeedingConfig(max_seeds=args.seeds))
     console.print(f"{len(seeds)} seeds from {len(stones)} stones in {time.perf_counter() - start:.1f} s")
-    parts = ConvexPartsCache(Path(args.db).resolve().parent / ".drystone-cache" / "convex")
+    parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
     with _progress() as bar:
         task = bar.add_task("convex parts", total=len(stones) + len(scene.placed))
         for stone in list(stones) + [p.stone for p in scene.placed]:
@@ -316,6 +316,50 @@ def cmd_plan_register(args: argparse.Namespace) -> int:
     console.print(f"{int(checked.survived.sum())} of the top {len(checked)} candidates survived the physics check "
                   f"({elapsed:.0f} s); wrote {', '.join(p.name for p in paths)} to {args.out}")
     return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from drystone.planning.executor import LocalExecutor
+    from drystone.planning.outputs import write_plan
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.planning.planner import PlannerConfig, plan
+    from drystone.planning.seeding import SeedingConfig
+
+    if not args.wall:
+        raise DrystoneError("plan needs --wall (or a stage: plan seeds | plan register)")
+    console = _console()
+    wall, scene, stones = _planning_inputs(args)
+    config = PlannerConfig(seeding=SeedingConfig(max_seeds=args.seeds), top=args.top, passes=args.passes, seed=args.seed)
+    parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
+    with _progress() as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        result = plan(scene, wall, stones, config=config, parts=parts, executor=LocalExecutor(args.workers),
+                      progress=progress)
+    paths = write_plan(args.out, wall, scene, result, stones)
+    timings = ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in result.timings_s.items())
+    counts = ", ".join(f"{name} {value}" for name, value in result.counts.items())
+    if not result.ok:
+        console.print(f"no placement: {result.reason} ({counts}; {timings})")
+        return 1
+    console.print(f"{len(result.placements)} placements ({counts}); {timings}; subset by {result.subset_method} "
+                  f"(gap {100 * result.subset_gap:.2f} %); wrote {', '.join(p.name for p in paths)} to {args.out}")
+    return 0
+
+
+def _cache_directory(db: str | None) -> Path:
+    """Where derived data (convex decompositions) is kept: beside a SQLite database file, else ./."""
+    from drystone.twin.database import database_url
+
+    url = database_url(db)
+    if not url.startswith("sqlite:///"):
+        return Path(".drystone-cache")
+    return Path(url.removeprefix("sqlite:///")).resolve().parent / ".drystone-cache"
 
 
 def cmd_terrain_design(args: argparse.Namespace) -> int:
@@ -413,7 +457,22 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--units", help="units of a centre mesh")
     build.add_argument("--out", default="wall")
     build.set_defaults(func=cmd_wall_build)
-    plan = commands.add_parser("plan", help="the geometric planner").add_subparsers(dest="plan", required=True)
+    planner = with_db(commands.add_parser(
+        "plan", help="the geometric planner: one iteration (placements to build next), or one of its stages",
+        description="Without a stage: one full planner iteration (seeding, TICR, physics, subset, approach) writing "
+                    "placements.json for a robot controller and plan.glb for a person."))
+    planner.add_argument("--wall", help="wall design TOML or centre mesh (required without a stage)")
+    planner.add_argument("--inventory", dest="db", help="the inventory database (same as --db)")
+    planner.add_argument("--units", help="units of a centre mesh")
+    planner.add_argument("--scene", help="scene JSON (ground and placed stones); default: flat ground at the foundation")
+    planner.add_argument("--seed", type=int, default=0)
+    planner.add_argument("--seeds", type=int, default=20_000, help="n: seeds kept (paper: about 2x10^4)")
+    planner.add_argument("--top", type=int, default=5_000, help="n_top: registered candidates physics-checked (paper: 5x10^3)")
+    planner.add_argument("--passes", type=int, default=2, choices=(1, 2), help="registration-plus-physics passes (paper: 2)")
+    planner.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    planner.add_argument("--out", default="plan")
+    planner.set_defaults(func=cmd_plan)
+    plan = planner.add_subparsers(dest="plan", required=False, metavar="{seeds,register}")
     seeds = with_db(plan.add_parser("seeds", help="seed candidate placements of the inventory's stones on the wall's rim"))
     seeds.add_argument("--wall", required=True, help="wall design TOML or centre mesh")
     seeds.add_argument("--units", help="units of a centre mesh")

@@ -12,6 +12,7 @@ import numpy as np
 from drystone.geometry.io import atomic_write_bytes
 from drystone.geometry.transforms import transform_points
 from drystone.planning.physics_check import CheckedCandidates
+from drystone.planning.planner import REJECTIONS, PlanResult
 from drystone.planning.rim import Rim
 from drystone.planning.scene import Scene
 from drystone.planning.seeding import Seeds
@@ -128,4 +129,41 @@ def write_candidates(out_dir: str | Path, wall: WallTarget, scene: Scene, checke
         mesh.visual.face_colors = COLOURS["survivor"]
         glb.add_geometry(mesh, geom_name=f"candidate_{rank}_{stone.id}")
     paths.append(atomic_write_bytes(out / "candidates.glb", glb.export(file_type="glb")))
+    return paths
+
+
+def write_plan(out_dir: str | Path, wall: WallTarget, scene: Scene, result: PlanResult, stones: Sequence[Stone]) -> list[Path]:
+    """Write placements.json (for a robot controller: each placement's stone id, pose as a 4x4
+    matrix and as position + quaternion, fitness and approach direction, with the stage timings
+    and counts) and plan.glb (the wall, the scene, the placements and a 1 m arrow along each
+    approach direction)."""
+    import trimesh
+
+    out = Path(out_dir)
+    record = {"ok": result.ok, "reason": result.reason, "placements": [p.to_dict() for p in result.placements],
+              "timings_s": result.timings_s, "counts": result.counts, "subset": {"method": result.subset_method,
+                                                                                "gap": result.subset_gap},
+              "rejections": {name: int((result.rejection == k).sum()) for k, name in enumerate(REJECTIONS)}}
+    paths = [atomic_write_bytes(out / "placements.json", json.dumps(record, indent=2).encode())]
+    glb = trimesh.Scene()
+    volume = wall.to_trimesh()
+    volume.visual.face_colors = COLOURS["wall"]
+    glb.add_geometry(volume, geom_name="bounding_volume")
+    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
+    ground.visual.face_colors = COLOURS["ground"]
+    glb.add_geometry(ground, geom_name="ground")
+    for index, placed in enumerate(scene.placed, start=1):
+        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
+        mesh.visual.face_colors = COLOURS["stone"]
+        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    by_id = {s.id: s for s in stones}
+    for rank, placement in enumerate(result.placements):
+        stone = by_id[placement.stone_id]
+        mesh = trimesh.Trimesh(transform_points(placement.T_world_stone, stone.low_vertices), stone.low_faces, process=False)
+        mesh.visual.face_colors = COLOURS["survivor"]
+        glb.add_geometry(mesh, geom_name=f"placement_{rank}_{stone.id}")
+        if np.all(np.isfinite(placement.n_place)):
+            start = placement.T_world_stone[:3, 3]
+            glb.add_geometry(trimesh.load_path(np.array([start, start + placement.n_place])), geom_name=f"approach_{rank}")
+    paths.append(atomic_write_bytes(out / "plan.glb", glb.export(file_type="glb")))
     return paths

@@ -18,7 +18,6 @@ import hashlib
 import io
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 
 from drystone.errors import InputError
 from drystone.geometry.io import atomic_write_bytes
+from drystone.planning.executor import Executor, LocalExecutor
 from drystone.planning.registration import RegistrationConfig, SearchSpace, register_batch
 from drystone.planning.scene import Scene
 from drystone.sim.convex import convex_parts
@@ -84,12 +84,14 @@ def check_candidates(
     parts: ConvexPartsCache,
     *,
     workers: int = 1,
+    executor: Executor | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[DropResult]:
     """Drop each candidate (stone ``stones[stone_index[i]]`` at ``T_world_stone[i]``) in ``world``.
 
-    ``workers`` > 1 spreads the drops over processes (each rebuilds the world from its inputs);
-    the results are the same as in one process, in input order. ``progress`` gets (done, total).
+    The drops run on ``executor`` (default: ``workers`` local processes, each rebuilding the world
+    from its inputs); the results are the same as in one process, in input order. ``progress``
+    gets (done, total).
     """
     stone_index = np.asarray(stone_index, dtype=np.int64)
     T_world_stone = np.asarray(T_world_stone, dtype=float)
@@ -99,42 +101,25 @@ def check_candidates(
         raise InputError(f"workers must be >= 1, got {workers}")
     bodies = {int(i): RigidBody.from_stone(stones[int(i)], np.eye(4), convex_parts=parts(stones[int(i)]))
               for i in np.unique(stone_index)}
+    executor = executor if executor is not None else LocalExecutor(workers)
     count = len(stone_index)
-    size = max(1, min(_DROP_CHUNK, -(-count // workers)))
+    size = max(1, min(_DROP_CHUNK, -(-count // max(1, getattr(executor, "workers", 1)))))
     chunks = [np.arange(start, min(start + size, count)) for start in range(0, count, size)]
-    jobs = [(stone_index[c], T_world_stone[c]) for c in chunks]
     results: list[DropResult] = []
-    if workers == 1 or len(chunks) <= 1:
-        for job in jobs:
-            results.extend(_drop_chunk(*job, world=world, bodies=bodies))
-            if progress is not None:
-                progress(len(results), count)
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(chunks), os.cpu_count() or 1), initializer=_init_worker,
-                                 initargs=(world, bodies)) as pool:
-            for chunk_results in pool.map(_drop_chunk_in_worker, jobs):
-                results.extend(chunk_results)
-                if progress is not None:
-                    progress(len(results), count)
+    for chunk_results in executor.map_shared(_drop_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
+                                             dict(world=world, bodies=bodies)):
+        results.extend(chunk_results)
+        if progress is not None:
+            progress(len(results), count)
     return results
 
 
 _DROP_CHUNK = 250
 """Drops sent to a worker at a time."""
 
-_WORKER_STATE: dict = {}
 
-
-def _init_worker(world: PhysicsWorld, bodies: dict[int, RigidBody]) -> None:
-    _WORKER_STATE.update(world=world, bodies=bodies)
-
-
-def _drop_chunk_in_worker(job: tuple[np.ndarray, np.ndarray]) -> list[DropResult]:
-    return _drop_chunk(*job, **_WORKER_STATE)
-
-
-def _drop_chunk(stone_index: np.ndarray, T_world_stone: np.ndarray, *, world: PhysicsWorld,
-                bodies: dict[int, RigidBody]) -> list[DropResult]:
+def _drop_chunk(job: tuple[np.ndarray, np.ndarray], *, world: PhysicsWorld, bodies: dict[int, RigidBody]) -> list[DropResult]:
+    stone_index, T_world_stone = job
     return [world.drop(bodies[int(i)].with_pose(T)) for i, T in zip(stone_index, T_world_stone)]
 
 
@@ -150,6 +135,10 @@ class CheckedCandidates:
     """(K, 4, 4) the registered pose that was dropped last (pass 2's if the candidate got there)."""
     rmse_m: np.ndarray
     """(K,) foot-point RMSE of that registration."""
+    contacts: np.ndarray
+    """(K,) int64: contact points (0.1 m voxels) of that registration."""
+    penetration_m: np.ndarray
+    """(K,) deepest penetration into a rigid object after that registration."""
     survived: np.ndarray
     """(K,) bool: the drop of that pose survived."""
     passes: np.ndarray
@@ -174,6 +163,7 @@ def register_and_check(
     config: RegistrationConfig = RegistrationConfig(),
     samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     workers: int = 1,
+    executor: Executor | None = None,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> CheckedCandidates:
     """TICR on every seed, the top ``top`` by RMSE through physics, repeated ``passes`` times
@@ -187,13 +177,16 @@ def register_and_check(
         return None if progress is None else (lambda done, total: progress(stage, done, total))
 
     stone_index = np.asarray(stone_index, dtype=np.int64)
-    first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, workers=workers,
+    executor = executor if executor is not None else LocalExecutor(workers)
+    first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, executor=executor,
                            progress=report("registration 1"))
     ranked = first.ranked()
     chosen = ranked[np.isfinite(first.rmse_m[ranked])][:top]
     poses = first.T_world_stone[chosen]
     rmse = first.rmse_m[chosen]
-    drops = check_candidates(world, stones, stone_index[chosen], poses, parts, workers=workers, progress=report("physics 1"))
+    contacts = first.contacts[chosen]
+    penetration = first.penetration_m[chosen]
+    drops = check_candidates(world, stones, stone_index[chosen], poses, parts, executor=executor, progress=report("physics 1"))
     survived = np.array([d.survived for d in drops], dtype=bool)
     pass_of = np.ones(len(chosen), dtype=np.int8)
     if passes == 2:
@@ -201,15 +194,17 @@ def register_and_check(
         if len(again):
             restart = np.array([drops[k].T_world_body_final for k in again])
             second = register_batch(stones, stone_index[chosen[again]], restart, space, config=config, samples=samples,
-                                    workers=workers, progress=report("registration 2"))
+                                    executor=executor, progress=report("registration 2"))
             redrops = check_candidates(world, stones, stone_index[chosen[again]], second.T_world_stone, parts,
-                                       workers=workers, progress=report("physics 2"))
+                                       executor=executor, progress=report("physics 2"))
             poses[again] = second.T_world_stone
             rmse[again] = second.rmse_m
+            contacts[again] = second.contacts
+            penetration[again] = second.penetration_m
             survived[again] = [d.survived for d in redrops]
             pass_of[again] = 2
             drops = list(drops)
             for k, d in zip(again, redrops):
                 drops[k] = d
     return CheckedCandidates(seed_index=chosen, stone_index=stone_index[chosen], T_world_stone=poses, rmse_m=rmse,
-                             survived=survived, passes=pass_of, drops=tuple(drops))
+                             contacts=contacts, penetration_m=penetration, survived=survived, passes=pass_of, drops=tuple(drops))

@@ -33,9 +33,7 @@ microseconds in C) run in a Python loop; batches can be spread over processes.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +42,7 @@ from drystone.errors import InputError
 from drystone.geometry.distance_field import DistanceField, sample_together
 from drystone.geometry.sampling import sample_surface
 from drystone.geometry.transforms import transform_points
+from drystone.planning.executor import Executor, LocalExecutor
 from drystone.planning.equilibrium import EquilibriumConfig, equilibria_of_groups, voxel_subsample_groups
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallTarget
@@ -77,6 +76,8 @@ class RegistrationConfig:
     gives no value; 1 cm measured better than 2 cm here (benchmarks/registration.py: 26 % versus
     22 % of 400 seeds survive physics): a stone "resting" on supports 2 cm away still tilts past
     the physics check's 2 degrees as it settles onto them."""
+    clearance_m: float = 0.0
+    """Gap the zero-penetration rows keep from rigid objects (0: touching allowed, the paper)."""
     penetration_allowance_m: float = 0.1
     """d_p: how far a stone may reach past the designed wall surface (paper)."""
     rigid_weight: float = 1.0
@@ -103,9 +104,11 @@ class RegistrationConfig:
     stall_tolerance: tuple[float, float] = (2e-3, 2e-3)
     """(metres, sin of angle): the pose error over ``stall_window`` iterations that counts as stalled."""
     stuck_iterations: int = 5
-    """TICR gives up a candidate that still penetrates a rigid object by more than d_c and has
-    not reduced its deepest penetration for this many iterations (a wedged stone: the final
-    result reports its penetration, and it fails the physics check)."""
+    """TICR gives up a candidate that still penetrates a rigid object by more than
+    ``stuck_penetration_m`` and has not reduced its deepest penetration for this many iterations
+    (a wedged stone: the final result reports its penetration, and it ranks last)."""
+    stuck_penetration_m: float = 0.02
+    """See ``stuck_iterations``."""
     equilibrium: EquilibriumConfig = field(default_factory=EquilibriumConfig)
 
 
@@ -266,6 +269,7 @@ def register_batch(
     config: RegistrationConfig = RegistrationConfig(),
     samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     workers: int = 1,
+    executor: Executor | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> RegistrationBatch:
     """Register many candidates: stone ``stones[stone_index[i]]`` from pose ``T_world_stone[i]``.
@@ -278,8 +282,9 @@ def register_batch(
         method: "ticr" or "icp" (the baseline).
         samples: per stone of ``stones``, its (P, 3) sample points and normals, stone frame
             (default :func:`stone_samples`).
-        workers: processes to spread the batches over (1: this process; each worker receives
-            the search space once).
+        workers: local processes to spread the batches over (1: this process; each worker
+            receives the search space once), when no ``executor`` is given.
+        executor: where the batches run (:mod:`drystone.planning.executor`).
         progress: called with (candidates done, total) after each batch.
 
     Returns:
@@ -309,24 +314,16 @@ def register_batch(
 
     out = _empty_batch(count)
     chunks = [np.arange(start, min(start + config.batch_size, count)) for start in range(0, count, config.batch_size)]
-    jobs = [(stone_index[c], T_world_stone[c]) for c in chunks]
-    ticr = method == "ticr"
+    executor = executor if executor is not None else LocalExecutor(workers)
+    shared = dict(inventory=inventory, space=space, ticr=method == "ticr", config=config)
     done = 0
-    if workers == 1 or len(chunks) <= 1:
-        results = (_register_chunk(*job, inventory=inventory, space=space, ticr=ticr, config=config) for job in jobs)
-        for chunk, result in zip(chunks, results):
-            _store(out, chunk, result)
-            done += len(chunk)
-            if progress is not None:
-                progress(done, count)
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(chunks), os.cpu_count() or 1), initializer=_init_worker,
-                                 initargs=(inventory, space, ticr, config)) as pool:
-            for chunk, result in zip(chunks, pool.map(_register_chunk_in_worker, jobs)):
-                _store(out, chunk, result)
-                done += len(chunk)
-                if progress is not None:
-                    progress(done, count)
+    for chunk, result in zip(chunks, executor.map_shared(_register_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
+                                                          shared)):
+        for key, value in result.items():
+            out[key][chunk] = value
+        done += len(chunk)
+        if progress is not None:
+            progress(done, count)
     return RegistrationBatch(**out)
 
 
@@ -346,26 +343,10 @@ class _Inventory:
     """The stones' own distance fields (from digitization), stone frames."""
 
 
-_WORKER_STATE: dict = {}
-
-
-def _init_worker(inventory: _Inventory, space: SearchSpace, ticr: bool, config: RegistrationConfig) -> None:
-    _WORKER_STATE.update(inventory=inventory, space=space, ticr=ticr, config=config)
-
-
-def _register_chunk_in_worker(job: tuple) -> dict[str, np.ndarray]:
-    return _register_chunk(*job, **_WORKER_STATE)
-
-
 def _empty_batch(count: int) -> dict[str, np.ndarray]:
     return dict(T_world_stone=np.zeros((count, 4, 4)), converged=np.zeros(count, bool), iterations=np.zeros(count, np.int64),
                 rmse_m=np.zeros(count), in_equilibrium=np.zeros(count, bool), penetration_m=np.zeros(count),
                 contacts=np.zeros(count, np.int64), stop_reason=np.zeros(count, np.int8))
-
-
-def _store(out: dict[str, np.ndarray], chunk: np.ndarray, result: dict[str, np.ndarray]) -> None:
-    for key, value in result.items():
-        out[key][chunk] = value
 
 
 def _pad_samples(samples: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -561,11 +542,12 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField
     return out
 
 
-def _register_chunk(stone_index: np.ndarray, T0: np.ndarray, *, inventory: _Inventory, space: SearchSpace, ticr: bool,
+def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory, space: SearchSpace, ticr: bool,
                     config: RegistrationConfig) -> dict[str, np.ndarray]:
-    """Register one batch of candidates: (B,) stones of ``inventory`` from (B, 4, 4) seed poses."""
+    """Register one batch of candidates: ``job`` = (B,) stones of ``inventory`` and (B, 4, 4) seed poses."""
     from scipy.spatial import cKDTree
 
+    stone_index, T0 = job
     points, normals, valid = inventory.points[stone_index], inventory.normals[stone_index], inventory.valid[stone_index]
     length_scale_m = inventory.length_scale_m[stone_index]
     batch = len(T0)
@@ -626,9 +608,9 @@ def _register_chunk(stone_index: np.ndarray, T0: np.ndarray, *, inventory: _Inve
                 # Penetrating points must come out (within one step's reach); the wall rows are
                 # scaled by psi so that, where the rows contradict, the rigid ones prevail.
                 A = [rows[j, r], config.surface_weight * rows[j, w], reverse_rows]
-                bound = [np.maximum(-foot.d[j, r], -step_m[b]),
+                bound = [np.maximum(-foot.d[j, r] - config.clearance_m, -step_m[b]),
                          config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[j, w], -step_m[b]),
-                         np.maximum(phi_q, -step_m[b])]
+                         np.maximum(phi_q - config.clearance_m, -step_m[b])]
                 row_points = [foot.p[j, r], foot.p[j, w], q_near]
                 steps[j] = _step(H[j], f[j], np.concatenate(A), np.concatenate(bound), np.concatenate(row_points),
                                  axes[j] if has_axis[j] else None, phi[b], step_m[b], config)
@@ -669,7 +651,7 @@ def _register_chunk(stone_index: np.ndarray, T0: np.ndarray, *, inventory: _Inve
             improved = now < least_penetration[idx] - _PENETRATION_PROGRESS_M
             least_penetration[idx[improved]] = now[improved]
             least_penetration_iteration[idx[improved]] = iteration
-            stuck = (now > config.contact_distance_m) & (
+            stuck = (now > config.stuck_penetration_m) & (
                 iteration - least_penetration_iteration[idx] >= config.stuck_iterations) & active[idx]
             active[idx[stuck]] = False
             reason[idx[stuck]] = STOP_REASONS.index("stuck")

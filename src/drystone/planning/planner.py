@@ -1,0 +1,261 @@
+"""One iteration of the geometric planner: from the scene, the wall and the inventory to a set of
+compatible placements to build next (paper, "Geometric planning", Fig. 8).
+
+Stages, each timed, each rejected candidate keeping the stage and the reason that rejected it:
+
+1. the rim and seeding (Eq. 1-6): up to n = 2x10^4 seeded poses;
+2. TICR registration of every seed, sorted by foot-point RMSE, the top n_top = 5x10^3 dropped in
+   the physics engine, the sequence run twice (Eq. 7-9, paper S6);
+3. classification of the survivors (the placeability classifier, when one is given: a callable
+   from candidates to probabilities; without one every survivor has probability 1);
+4. the compatible subset of largest total fitness (Eq. 10-11);
+5. the approach direction n_place of each chosen placement.
+
+Independent work (registration batches, physics drops) runs on an executor
+(:mod:`drystone.planning.executor`): local processes by default.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drystone.errors import InputError
+from drystone.planning.approach import ApproachConfig, approach_directions
+from drystone.planning.executor import Executor, LocalExecutor
+from drystone.planning.physics_check import ConvexPartsCache, physics_world, register_and_check
+from drystone.planning.registration import RegistrationConfig, search_space, stone_samples
+from drystone.planning.rim import RimConfig, find_rim
+from drystone.planning.scene import Scene
+from drystone.planning.seeding import SeedingConfig, seed_candidates
+from drystone.planning.subset import SubsetConfig, candidate_conflicts, candidate_fitness, select_subset
+from drystone.planning.wall import WallTarget
+from drystone.sim.physics import PhysicsConfig
+from drystone.stones.record import Stone
+
+STAGES = ("seeding", "registration and physics", "classification", "subset", "approach")
+"""The planner's stages, in order (PlanResult.timings_s keys)."""
+
+REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach")
+"""Why a seed did not become a placement (PlanResult.rejection, by code): 0 it did; not among
+the n_top best registrations by RMSE; still penetrating a rigid object after registration; moved
+or turned past the physics thresholds; classified not placeable; incompatible with a fitter
+chosen candidate (subset selection); no free approach direction."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerConfig:
+    """Every stage's settings; defaults are the paper's where it gives them."""
+
+    rim: RimConfig = field(default_factory=RimConfig)
+    seeding: SeedingConfig = field(default_factory=SeedingConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    subset: SubsetConfig = field(default_factory=SubsetConfig)
+    approach: ApproachConfig = field(default_factory=ApproachConfig)
+    top: int = 5_000
+    """n_top: registered candidates sent to the physics check (paper)."""
+    passes: int = 2
+    """Registration-plus-physics passes per planner iteration (paper, S6)."""
+    min_probability: float = 0.5
+    """Survivors the classifier gives a lower placeability probability are rejected."""
+    max_penetration_m: float = 0.01
+    """A registered candidate still deeper than this in a rigid object ranks after every other
+    (RegistrationBatch.ranked) and, if it fails physics, is rejected as "penetrating"."""
+    seed: int = 0
+    """Seed of the randomised steps (seeding's surface samples)."""
+
+    def __post_init__(self) -> None:
+        if self.top < 1 or self.passes not in (1, 2):
+            raise InputError(f"top must be >= 1 and passes 1 or 2, got {self.top} and {self.passes}")
+        if not 0.0 <= self.min_probability <= 1.0:
+            raise InputError(f"min_probability must lie in [0, 1], got {self.min_probability}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Placement:
+    """One chosen placement, what a robot controller needs to execute it."""
+
+    stone_id: str
+    T_world_stone: np.ndarray
+    """(4, 4) the pose to place the stone at: stone frame to world."""
+    fitness: float
+    """v_i of Eq. 10."""
+    n_place: np.ndarray
+    """(3,) unit, world frame: the stone arrives along -n_place over the last metre (NaN if none)."""
+    rmse_m: float
+    probability: float
+    """Classifier placeability probability (1 without a classifier)."""
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the pose as a 4x4 matrix and as position + quaternion (w, x, y, z)."""
+        return {"stone_id": self.stone_id, "T_world_stone": self.T_world_stone.tolist(),
+                "position_m": self.T_world_stone[:3, 3].tolist(), "quaternion_wxyz": _quaternion(self.T_world_stone[:3, :3]),
+                "fitness": self.fitness, "approach_direction": self.n_place.tolist(), "rmse_m": self.rmse_m,
+                "probability": self.probability}
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanResult:
+    """The outcome of one planner iteration."""
+
+    placements: tuple[Placement, ...]
+    """The compatible subset, fittest first."""
+    ok: bool
+    """At least one placement was found."""
+    reason: str
+    """Why not, when not ok ("" when ok)."""
+    timings_s: dict[str, float]
+    """Wall-clock seconds per stage (STAGES)."""
+    counts: dict[str, int]
+    """Candidates at each stage: seeds, physics-checked, survived, placeable, chosen."""
+    stone_ids: tuple[str, ...]
+    """The inventory's stone ids, indexed by ``seed_stone``."""
+    seed_stone: np.ndarray
+    """(N,) int64: the stone of each seed."""
+    seed_poses: np.ndarray
+    """(N, 4, 4) the seeded poses."""
+    rejection: np.ndarray
+    """(N,) int8: per seed, an index into REJECTIONS (0: chosen)."""
+    subset_method: str
+    """"milp" or "greedy" (SubsetResult.method); "" when no subset was solved."""
+    subset_gap: float
+    """SubsetResult.gap (0: proven optimal)."""
+
+    def rejected(self, reason: str) -> np.ndarray:
+        """Indices of the seeds rejected for ``reason`` (one of REJECTIONS)."""
+        return np.flatnonzero(self.rejection == REJECTIONS.index(reason))
+
+
+def plan(
+    scene: Scene,
+    wall: WallTarget,
+    inventory: Sequence[Stone],
+    *,
+    config: PlannerConfig = PlannerConfig(),
+    classifier: Callable[..., np.ndarray] | None = None,
+    parts: ConvexPartsCache | None = None,
+    executor: Executor | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> PlanResult:
+    """One planner iteration (module docstring).
+
+    Args:
+        scene: the ground and the stones placed so far.
+        wall: the designed wall.
+        inventory: the stones available.
+        classifier: ``classifier(stones, stone_index, T_world_stone, space) -> (K,) probabilities``;
+            None: no classification (every survivor has probability 1).
+        parts: convex decompositions (pass a `ConvexPartsCache` with a directory to keep them).
+        executor: where registration and physics run (default: local processes, all cores).
+        progress: called with (stage, done, total).
+    """
+    inventory = list(inventory)
+    if not inventory:
+        raise InputError("the inventory holds no stones")
+    executor = executor if executor is not None else LocalExecutor()
+    parts = parts if parts is not None else ConvexPartsCache()
+    timings = {stage: 0.0 for stage in STAGES}
+    ids = tuple(s.id for s in inventory)
+
+    start = time.perf_counter()
+    rim = find_rim(wall, scene, config=config.rim)
+    seeds = seed_candidates(wall, rim, inventory, config=config.seeding, seed=config.seed)
+    timings["seeding"] = time.perf_counter() - start
+    count = len(seeds)
+    rejection = np.full(count, REJECTIONS.index("not in top n_top"), dtype=np.int8)
+    counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "chosen": 0}
+
+    def result(placements: tuple[Placement, ...], reason: str, method: str = "", gap: float = 0.0) -> PlanResult:
+        return PlanResult(placements=placements, ok=bool(placements), reason="" if placements else reason, timings_s=timings,
+                          counts=counts, stone_ids=ids, seed_stone=seeds.stone_index, seed_poses=seeds.T_world_stone,
+                          rejection=rejection, subset_method=method, subset_gap=gap)
+
+    if not rim.ok:
+        return result((), f"no rim: {rim.reason}")
+    if count == 0:
+        return result((), "no seeds: no stone edge frame matched a seed frame on the rim")
+
+    start = time.perf_counter()
+    space = search_space(wall, scene)
+    world = physics_world(scene, parts, config=config.physics)
+    samples = [stone_samples(s, config=config.registration) for s in inventory]
+    checked = register_and_check(inventory, seeds.stone_index, seeds.T_world_stone, space, world, parts, top=config.top,
+                                 passes=config.passes, config=config.registration, samples=samples, executor=executor,
+                                 progress=progress)
+    timings["registration and physics"] = time.perf_counter() - start
+    counts["physics-checked"] = len(checked)
+    rejection[checked.seed_index] = np.where(checked.penetration_m > config.max_penetration_m, REJECTIONS.index("penetrating"),
+                                             REJECTIONS.index("physics"))
+    survivors = np.flatnonzero(checked.survived)
+    counts["survived"] = len(survivors)
+    if len(survivors) == 0:
+        return result((), "no registered candidate survived the physics check")
+
+    start = time.perf_counter()
+    stone_index = checked.stone_index[survivors]
+    poses = checked.T_world_stone[survivors]
+    if classifier is None:
+        probability = np.ones(len(survivors))
+    else:
+        probability = np.asarray(classifier(inventory, stone_index, poses, space), dtype=float)
+        if probability.shape != (len(survivors),):
+            raise InputError(f"the classifier must return ({len(survivors)},) probabilities, got {probability.shape}")
+    placeable = probability >= config.min_probability
+    rejection[checked.seed_index[survivors[~placeable]]] = REJECTIONS.index("classifier")
+    counts["placeable"] = int(placeable.sum())
+    timings["classification"] = time.perf_counter() - start
+    if not placeable.any():
+        return result((), "the classifier found no survivor placeable")
+
+    start = time.perf_counter()
+    keep = survivors[placeable]
+    fitness = candidate_fitness(checked.rmse_m[keep], probability[placeable], checked.contacts[keep],
+                                checked.T_world_stone[keep, 2, 3], config=config.subset)
+    conflicts = candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset)
+    subset = select_subset(fitness, conflicts, config=config.subset)
+    chosen = keep[subset.chosen]
+    rejection[checked.seed_index[keep]] = REJECTIONS.index("conflict")
+    timings["subset"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    chosen_stones = [inventory[int(i)] for i in checked.stone_index[chosen]]
+    approaches = approach_directions(scene, chosen_stones, checked.T_world_stone[chosen], config=config.approach)
+    timings["approach"] = time.perf_counter() - start
+    placements = []
+    chosen_fitness = fitness[subset.chosen]
+    for k in np.argsort(-chosen_fitness, kind="stable"):
+        seed_index = checked.seed_index[chosen[k]]
+        if not approaches[k].ok:
+            rejection[seed_index] = REJECTIONS.index("no approach")
+            continue
+        rejection[seed_index] = REJECTIONS.index("chosen")
+        placements.append(Placement(stone_id=chosen_stones[k].id, T_world_stone=checked.T_world_stone[chosen[k]].copy(),
+                                    fitness=float(chosen_fitness[k]), n_place=approaches[k].n_place,
+                                    rmse_m=float(checked.rmse_m[chosen[k]]),
+                                    probability=float(probability[placeable][subset.chosen[k]])))
+    counts["chosen"] = len(placements)
+    return result(tuple(placements), "no chosen placement has a free approach direction", subset.method, subset.gap)
+
+
+def _quaternion(R: np.ndarray) -> list[float]:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    trace = float(np.trace(R))
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = [0.0] * 4
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q, dtype=float)
+    q /= np.linalg.norm(q)
+    return (q if q[0] >= 0 else -q).tolist()

@@ -1,0 +1,66 @@
+"""One planner iteration end to end, on boxes (convex: no coacd) beside an empty low wall."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from drystone.geometry.transforms import transform_points
+from drystone.planning.executor import LocalExecutor
+from drystone.planning.planner import REJECTIONS, STAGES, PlannerConfig, plan
+from drystone.planning.scene import Scene
+from drystone.planning.seeding import SeedingConfig
+from drystone.planning.subset import candidate_conflicts
+from drystone.planning.wall import WallDesign, wall_from_design
+from drystone.stones.digitize import stone_from_mesh
+
+
+@pytest.fixture(scope="module")
+def planned():
+    wall = wall_from_design(WallDesign(name="low", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    rng = np.random.default_rng(0)
+    stones = []
+    for i in range(6):
+        mesh = trimesh.creation.box(extents=[rng.uniform(0.5, 0.8), rng.uniform(0.35, 0.5), rng.uniform(0.2, 0.3)])
+        stones.append(stone_from_mesh(mesh.vertices, mesh.faces, stone_id=f"b{i}").stone)
+    config = PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300))
+    return stones, plan(scene, wall, stones, config=config, executor=LocalExecutor(1))
+
+
+def test_the_planner_returns_compatible_placements_on_the_ground(planned):
+    stones, result = planned
+    assert result.ok and len(result.placements) >= 2
+    ids = [p.stone_id for p in result.placements]
+    assert len(set(ids)) == len(ids)  # a stone is placed once
+    by_id = {s.id: s for s in stones}
+    chosen = [by_id[i] for i in ids]
+    poses = np.array([p.T_world_stone for p in result.placements])
+    assert len(candidate_conflicts(chosen, np.arange(len(chosen)), poses)) == 0  # no two intersect
+    for stone, T, placement in zip(chosen, poses, result.placements):
+        assert transform_points(T, stone.vertices)[:, 2].min() > -0.01  # not in the ground
+        assert np.linalg.norm(placement.n_place) == pytest.approx(1.0) and placement.n_place[2] > 0
+    fitness = [p.fitness for p in result.placements]
+    assert fitness == sorted(fitness, reverse=True)
+
+
+def test_every_seed_keeps_the_reason_it_was_rejected(planned):
+    _, result = planned
+    assert len(result.rejection) == result.counts["seeds"] == len(result.seed_poses)
+    assert len(result.rejected("chosen")) == len(result.placements) == result.counts["chosen"]
+    assert len(result.rejected("not in top n_top")) == result.counts["seeds"] - result.counts["physics-checked"]
+    assert len(result.rejected("physics")) + len(result.rejected("penetrating")) == \
+        result.counts["physics-checked"] - result.counts["survived"]
+    assert set(result.timings_s) == set(STAGES) and result.subset_method in ("milp", "greedy")
+    assert set(np.unique(result.rejection)) <= set(range(len(REJECTIONS)))
+
+
+def test_placements_serialise_with_a_quaternion_of_their_rotation(planned):
+    _, result = planned
+    record = result.placements[0].to_dict()
+    w, x, y, z = record["quaternion_wxyz"]
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(R, np.array(record["T_world_stone"])[:3, :3], atol=1e-9)
+    assert record["position_m"] == record["T_world_stone"][0][3:] + record["T_world_stone"][1][3:] + record["T_world_stone"][2][3:]

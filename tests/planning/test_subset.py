@@ -1,0 +1,220 @@
+"""Compatible subset selection (Eq. 10-11): conflicts, fitness, exact and heuristic selection."""
+
+import itertools
+
+import numpy as np
+import pytest
+import trimesh
+
+from drystone.errors import InputError
+from drystone.geometry.transforms import make_transform, rotation_about_axis
+from drystone.planning.subset import (
+    SubsetConfig,
+    candidate_conflicts,
+    candidate_fitness,
+    select_subset,
+)
+from drystone.stones.digitize import stone_from_mesh
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    mesh = trimesh.creation.box(extents=[0.6, 0.5, 0.3])
+    a = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="a").stone
+    b = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="b").stone
+    bar = trimesh.creation.box(extents=[1.0, 0.2, 0.2])
+    c = stone_from_mesh(bar.vertices, bar.faces, stone_id="c").stone
+    d = stone_from_mesh(bar.vertices, bar.faces, stone_id="d").stone
+    return [a, b, c, d]
+
+
+def _pose(x, y=0.0, z=0.15, yaw_deg=0.0):
+    return make_transform(rotation_about_axis([0.0, 0.0, 1.0], np.radians(yaw_deg)), [x, y, z])
+
+
+def _is_independent(chosen, conflicts):
+    chosen = set(chosen.tolist())
+    return not any(i in chosen and j in chosen for i, j in conflicts.tolist())
+
+
+def _brute_force(fitness, conflicts):
+    n = len(fitness)
+    best = 0.0
+    for mask in range(1 << n):
+        members = [i for i in range(n) if mask >> i & 1]
+        if any((mask >> i & 1) and (mask >> j & 1) for i, j in conflicts):
+            continue
+        best = max(best, float(np.sum(np.maximum(fitness[members], 0.0))) if members else 0.0)
+    return best
+
+
+def _random_graph(rng, n, density):
+    pairs = np.array(list(itertools.combinations(range(n), 2)), dtype=np.int64)
+    return pairs[rng.random(len(pairs)) < density]
+
+
+# --- conflicts -----------------------------------------------------------------------------------
+
+
+def test_same_stone_conflicts_wherever_the_poses_are(boxes):
+    poses = np.array([_pose(0.0), _pose(5.0), _pose(10.0)])
+    conflicts = candidate_conflicts(boxes, np.array([0, 0, 1]), poses)
+    assert conflicts.tolist() == [[0, 1]]
+    result = select_subset(np.array([0.9, 0.8, 0.5]), conflicts)
+    assert result.chosen.tolist() == [0, 2]
+
+
+def test_overlapping_boxes_conflict_and_separated_or_touching_ones_do_not(boxes):
+    poses = np.array([
+        _pose(0.0), _pose(0.4),              # 20 cm overlap along x
+        _pose(3.0), _pose(3.0, 0.505),       # side by side, 5 mm apart
+        _pose(6.0), _pose(6.0, z=0.45),      # stacked, touching
+        _pose(9.0), _pose(9.35, yaw_deg=45.0),  # rotated corner pushed into the other's face
+    ])
+    conflicts = candidate_conflicts(boxes, np.array([0, 1, 0, 1, 0, 1, 0, 1]), poses)
+    # Same stone pairs come back too; keep the geometric ones (different stones) only.
+    geometric = [p for p in conflicts.tolist() if p[0] % 2 != p[1] % 2]
+    assert geometric == [[0, 1], [6, 7]]
+
+
+def test_crossing_bars_conflict_although_no_vertex_is_inside(boxes):
+    # A plus sign: neither bar has a corner inside the other; the surface probes catch it.
+    poses = np.array([_pose(0.0, z=0.1), _pose(0.0, z=0.1, yaw_deg=90.0)])
+    assert candidate_conflicts(boxes, np.array([2, 3]), poses).tolist() == [[0, 1]]
+
+
+def test_overlapping_meshes_are_never_both_chosen_separated_ones_are(boxes):
+    poses = np.array([_pose(0.0), _pose(0.4), _pose(3.0), _pose(4.1)])  # bars 1 m long, 10 cm apart
+    index = np.array([0, 1, 2, 3])
+    conflicts = candidate_conflicts(boxes, index, poses)
+    assert conflicts.tolist() == [[0, 1]]
+    result = select_subset(np.array([0.6, 0.7, 0.5, 0.5]), conflicts)
+    assert result.chosen.tolist() == [1, 2, 3]
+    assert result.method == "milp" and result.gap == 0.0 and result.optimal
+
+
+def test_conflicts_match_a_pairwise_loop_on_random_poses(boxes):
+    rng = np.random.default_rng(4)
+    n = 40
+    index = rng.integers(0, 4, n)
+    poses = np.array([_pose(*rng.uniform(0.0, 3.0, 2), z=0.15, yaw_deg=rng.uniform(0, 360)) for _ in range(n)])
+    fast = candidate_conflicts(boxes, index, poses)
+    slow = []
+    for i, j in itertools.combinations(range(n), 2):
+        if index[i] == index[j] or len(candidate_conflicts(boxes, index[[i, j]], poses[[i, j]])):
+            slow.append([i, j])
+    assert fast.tolist() == slow
+    assert fast.dtype == np.int64 and np.all(fast[:, 0] < fast[:, 1])
+
+
+def test_conflict_input_is_checked(boxes):
+    with pytest.raises(InputError, match="T_world_stone must be"):
+        candidate_conflicts(boxes, np.array([0, 1]), np.eye(4)[None])
+    with pytest.raises(InputError, match=r"stone_index must lie in \[0, 4\)"):
+        candidate_conflicts(boxes, np.array([0, 7]), np.array([_pose(0.0), _pose(1.0)]))
+    skewed = _pose(0.0)
+    skewed[0, 0] = 2.0
+    with pytest.raises(InputError, match="orthonormal"):
+        candidate_conflicts(boxes, np.array([0, 1]), np.array([_pose(1.0), skewed]))
+
+
+# --- fitness -------------------------------------------------------------------------------------
+
+
+def test_fitness_prefers_fit_probability_contacts_and_low_places():
+    base = {"rmse_m": [0.02, 0.02], "probability": [0.8, 0.8], "contacts": [10, 10], "height_m": [0.5, 0.5]}
+    for name, better, worse in (("rmse_m", 0.01, 0.05), ("probability", 0.9, 0.4), ("contacts", 20, 3),
+                                ("height_m", 0.2, 0.8)):
+        values = {k: np.array(v, dtype=float) for k, v in base.items()}
+        values[name] = np.array([better, worse], dtype=float)
+        v = candidate_fitness(**values)
+        assert v[0] > v[1], name
+    v = candidate_fitness(np.array([0.0, np.inf]), np.ones(2), np.array([1000, 0]), np.array([0.0, 10.0]))
+    assert v[0] == pytest.approx(1.0, abs=1e-6) and v[1] == pytest.approx(0.3, abs=1e-3)  # only the probability
+    assert np.all((v >= 0) & (v <= 1))
+
+
+def test_fitness_input_is_checked():
+    ones = np.ones(3)
+    with pytest.raises(InputError, match="probability must be"):
+        candidate_fitness(ones, np.ones(2), ones, ones)
+    with pytest.raises(InputError, match="rmse_m must be"):
+        candidate_fitness(np.array([0.1, np.nan, 0.1]), ones, ones, ones)
+    with pytest.raises(InputError, match=r"probability must be finite and in \[0, 1\]"):
+        candidate_fitness(ones, np.array([0.5, 1.5, 0.5]), ones, ones)
+    with pytest.raises(InputError, match="must be finite and > 0"):
+        SubsetConfig(rmse_scale_m=0.0)
+
+
+# --- selection -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_exact_answer_equals_brute_force_and_heuristic_is_feasible_and_no_better(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(8, 13))
+    conflicts = _random_graph(rng, n, density=rng.uniform(0.15, 0.6))
+    fitness = rng.uniform(0.0, 1.0, n)
+    optimum = _brute_force(fitness, conflicts)
+
+    exact = select_subset(fitness, conflicts)
+    assert exact.method == "milp" and exact.optimal and exact.gap == 0.0
+    assert exact.total_fitness == pytest.approx(optimum, rel=1e-6)
+    assert _is_independent(exact.chosen, conflicts)
+    assert exact.chosen.dtype == np.int64 and np.all(np.diff(exact.chosen) > 0)
+
+    heuristic = select_subset(fitness, conflicts, config=SubsetConfig(max_exact_candidates=0))
+    assert heuristic.method == "greedy" and not heuristic.optimal
+    assert _is_independent(heuristic.chosen, conflicts)
+    assert heuristic.total_fitness <= optimum + 1e-9
+    assert heuristic.upper_bound >= optimum - 1e-9  # the LP bound is a bound
+    assert heuristic.gap == pytest.approx((heuristic.upper_bound - heuristic.total_fitness) / heuristic.upper_bound)
+
+
+def test_heuristic_on_a_large_instance_is_feasible_and_close():
+    rng = np.random.default_rng(7)
+    n = 500
+    points = rng.uniform(0.0, 1.0, (n, 2))
+    # A geometric graph like the planner's: nearby candidates conflict (about 2000 edges).
+    from scipy.spatial import cKDTree
+
+    conflicts = cKDTree(points).query_pairs(0.071, output_type="ndarray")
+    fitness = rng.uniform(0.2, 1.0, n)
+    exact = select_subset(fitness, conflicts)
+    heuristic = select_subset(fitness, conflicts, config=SubsetConfig(max_exact_candidates=0))
+    assert 1500 <= len(conflicts) <= 2500
+    assert _is_independent(exact.chosen, conflicts) and _is_independent(heuristic.chosen, conflicts)
+    assert heuristic.total_fitness <= exact.total_fitness + 1e-9
+    assert heuristic.total_fitness >= 0.95 * exact.total_fitness
+    assert heuristic.gap >= (exact.total_fitness - heuristic.total_fitness) / heuristic.upper_bound - 1e-9
+
+
+def test_time_limited_milp_falls_back_and_stays_feasible():
+    rng = np.random.default_rng(11)
+    n = 300
+    conflicts = _random_graph(rng, n, density=0.05)
+    fitness = rng.uniform(0.0, 1.0, n)
+    result = select_subset(fitness, conflicts, config=SubsetConfig(time_limit_s=0.001))
+    assert _is_independent(result.chosen, conflicts)
+    if not result.optimal:
+        assert result.gap > 0.0 and result.upper_bound >= result.total_fitness
+
+
+def test_no_conflicts_take_every_positive_candidate():
+    result = select_subset(np.array([0.5, 0.0, -1.0, 0.2]), np.zeros((0, 2), dtype=np.int64))
+    assert result.chosen.tolist() == [0, 3] and result.total_fitness == pytest.approx(0.7)
+    empty = select_subset(np.zeros(0), np.zeros((0, 2)))
+    assert empty.chosen.tolist() == [] and empty.total_fitness == 0.0
+
+
+def test_selection_input_is_checked():
+    with pytest.raises(InputError, match=r"fitness must be \(N,\)"):
+        select_subset(np.ones((3, 2)), np.zeros((0, 2)))
+    with pytest.raises(InputError, match="fitness must be finite, got nan at index 1"):
+        select_subset(np.array([0.5, np.nan]), np.zeros((0, 2)))
+    with pytest.raises(InputError, match=r"conflicts must be \(E, 2\)"):
+        select_subset(np.ones(3), np.array([[0, 1, 2]]))
+    with pytest.raises(InputError, match=r"conflicts must index candidates in \[0, 3\), got \[0, 5\]"):
+        select_subset(np.ones(3), np.array([[0, 5]]))
+    with pytest.raises(InputError, match="integer candidate indices"):
+        select_subset(np.ones(3), np.array([[0.5, 1.0]]))
