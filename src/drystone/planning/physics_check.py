@@ -178,8 +178,11 @@ def register_and_check(
 
     stone_index = np.asarray(stone_index, dtype=np.int64)
     executor = executor if executor is not None else LocalExecutor(workers)
+    # Only the top n_top are wanted: keep twice their share when dropping early (a margin for
+    # candidates whose RMSE ranks change after the early-drop iteration).
+    keep = min(1.0, 2.0 * top / max(1, len(stone_index)))
     first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, executor=executor,
-                           progress=report("registration 1"))
+                           keep_fraction=keep, progress=report("registration 1"))
     ranked = first.ranked()
     chosen = ranked[np.isfinite(first.rmse_m[ranked])][:top]
     poses = first.T_world_stone[chosen]

@@ -50,11 +50,12 @@ from drystone.stones.record import Stone
 
 METHODS = ("ticr", "icp")
 
-STOP_REASONS = ("converged", "iterations", "stalled", "stuck", "lost")
+STOP_REASONS = ("converged", "iterations", "stalled", "stuck", "lost", "dropped")
 """Why registration of a candidate stopped, by code: the pose error between iterations fell below
 the convergence threshold; n_iter was reached; the pose stopped changing without converging
 (RegistrationConfig.stall_window); TICR could not reduce a penetration (stuck_iterations); no
-sample point had a foot point within d_i."""
+sample point had a foot point within d_i; dropped early as outside the best ``keep_fraction``
+(:func:`register_batch`)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,6 +97,12 @@ class RegistrationConfig:
     gets out in two steps instead of five)."""
     batch_size: int = 256
     """Candidates registered together (memory grows as batch_size x max_sample_points)."""
+    early_drop_iteration: int = 8
+    """With ``keep_fraction`` < 1 (:func:`register_batch`), at this iteration each batch stops the
+    candidates outside its best keep_fraction by (penetrating, foot-point RMSE)."""
+    coarse_sample_points: int = 200
+    """Coarse to fine: a candidate registers on this many of its sample points until its pose
+    settles, then on all of them (0: always all)."""
     stall_window: int = 5
     """A candidate whose pose comes back within ``stall_tolerance`` of its pose 2 to this many
     iterations before has stalled (cycling between constraints with steps above the convergence
@@ -270,6 +277,7 @@ def register_batch(
     samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     workers: int = 1,
     executor: Executor | None = None,
+    keep_fraction: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> RegistrationBatch:
     """Register many candidates: stone ``stones[stone_index[i]]`` from pose ``T_world_stone[i]``.
@@ -285,6 +293,9 @@ def register_batch(
         workers: local processes to spread the batches over (1: this process; each worker
             receives the search space once), when no ``executor`` is given.
         executor: where the batches run (:mod:`drystone.planning.executor`).
+        keep_fraction: in (0, 1]: only this best fraction is wanted (the caller keeps the top
+            n_top by RMSE): at ``config.early_drop_iteration`` the others stop ("dropped"; the
+            paper registers every seed to the end). 1: none is dropped.
         progress: called with (candidates done, total) after each batch.
 
     Returns:
@@ -302,6 +313,8 @@ def register_batch(
         raise InputError(f"samples must hold one (points, normals) pair per stone ({len(stones)}), got {len(samples)}")
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
+    if not 0.0 < keep_fraction <= 1.0:
+        raise InputError(f"keep_fraction must lie in (0, 1], got {keep_fraction}")
     count = len(stone_index)
     if samples is None:
         used = set(np.unique(stone_index).tolist())
@@ -315,7 +328,7 @@ def register_batch(
     out = _empty_batch(count)
     chunks = [np.arange(start, min(start + config.batch_size, count)) for start in range(0, count, config.batch_size)]
     executor = executor if executor is not None else LocalExecutor(workers)
-    shared = dict(inventory=inventory, space=space, ticr=method == "ticr", config=config)
+    shared = dict(inventory=inventory, space=space, ticr=method == "ticr", config=config, keep_fraction=keep_fraction)
     done = 0
     for chunk, result in zip(chunks, executor.map_shared(_register_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
                                                           shared)):
@@ -486,6 +499,8 @@ _ROW_TOLERANCE_M = 1e-4
 """A row violated by more than this is added to the next round."""
 _CONSTRAINT_ROUNDS = 4
 """Rounds of constraint generation (the last solution is taken if rows are still violated)."""
+_RANK_PENETRATION_M = 0.01
+"""Penetration beyond which a candidate ranks after every penetration-free one (ranked's default)."""
 _PENETRATION_PROGRESS_M = 1e-3
 """A reduction of the deepest penetration by less than this is no progress (stuck_iterations)."""
 """Rounds of constraint generation (the last solution is taken if rows are still violated)."""
@@ -542,112 +557,154 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField
     return out
 
 
+@dataclass
+class _ChunkState:
+    """Per-candidate state of one batch while it registers (arrays of length B)."""
+
+    T: np.ndarray
+    phi: np.ndarray
+    previous_axis: np.ndarray
+    penetration: np.ndarray
+    """Deepest penetration at the last iteration (both directions)."""
+
+
+def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index: np.ndarray, inventory: _Inventory,
+                 space: SearchSpace, tree, radius: np.ndarray, ticr: bool,
+                 config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One iteration's steps (len(idx), 6) for candidates ``idx`` of a batch on their first
+    ``width`` sample points; also whether each had no foot point (lost), its penetration and its
+    foot-point RMSE before the step."""
+    stones = stone_index[idx]
+    points, normals, valid = (inventory.points[stones, :width], inventory.normals[stones, :width],
+                              inventory.valid[stones, :width])
+    T = state.T
+    step_m = np.full(len(idx), config.max_step_m)
+    if ticr:
+        step_m = np.clip(state.penetration[idx], config.max_step_m, max(config.max_step_m, config.max_escape_step_m))
+    # A point moves at most this far in one step (translation plus rotation about the centroid):
+    # only points that close to a boundary can reach it, so only they need a constraint row.
+    reach = step_m + config.max_step_rad * radius[idx]
+    foot = _foot_points(T[idx], points, normals, valid, space, config)
+    c = T[idx, :3, 3]
+    rows = np.concatenate([np.cross(foot.p - c[:, None, :], foot.n_q), foot.n_q], axis=2)  # d(residual)/d(a, t), Eq. 9
+    if ticr:
+        weights = np.where(foot.on_rigid, config.rigid_weight, config.surface_weight) * foot.matched
+    else:
+        weights = foot.matched.astype(float)
+    weighted = rows * weights[..., None]
+    H = np.matmul(weighted.transpose(0, 2, 1), weighted) + 1e-9 * np.eye(6)
+    f = np.matmul(weighted.transpose(0, 2, 1), (weights * foot.d)[..., None])[..., 0]
+    lost = ~foot.matched.any(axis=1)
+    rmse = np.sqrt(np.where(foot.matched, foot.d**2, 0.0).sum(axis=1) / np.maximum(foot.matched.sum(axis=1), 1))
+    steps = np.zeros((len(idx), 6))
+    if not ticr:
+        empty = np.zeros((0, 6))
+        for j in range(len(idx)):
+            steps[j] = _step(H[j], f[j], empty, np.zeros(0), np.zeros((0, 3)), None, 0.0, config.max_step_m, config)
+        return steps, lost, np.zeros(len(idx)), rmse
+
+    balanced, axes, counts = _equilibria(foot, c, inventory.length_scale_m[stones], config)
+    has_axis = (counts > 0) & ~balanced & (np.abs(axes).sum(axis=1) > 0)
+    reversed_ = has_axis & (np.einsum("bi,bi->b", axes, state.previous_axis[idx]) < 0)
+    state.phi[idx[reversed_]] *= 0.5  # omega reversed: halve the forced rotation (paper)
+    state.previous_axis[idx[has_axis]] = axes[has_axis]
+    near = (foot.d >= -reach[:, None]) & valid & (foot.d <= config.match_distance_m)
+    rigid_rows = near & foot.on_rigid  # zero penetration into rigid objects
+    wall_rows = near & ~foot.on_rigid & (foot.d >= config.penetration_allowance_m - reach[:, None])  # at most d_p
+    reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, stones, T[idx], radius[idx], reach)
+               if tree is not None else [(np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)))] * len(idx))
+    for j, b in enumerate(idx):
+        r, w = rigid_rows[j], wall_rows[j]
+        reverse_rows, phi_q, q_near = reverse[j]
+        # Penetrating points must come out (within one step's reach); the wall rows are scaled by
+        # psi so that, where the rows contradict, the rigid ones prevail.
+        A = [rows[j, r], config.surface_weight * rows[j, w], reverse_rows]
+        bound = [np.maximum(-foot.d[j, r] - config.clearance_m, -step_m[j]),
+                 config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[j, w], -step_m[j]),
+                 np.maximum(phi_q - config.clearance_m, -step_m[j])]
+        row_points = [foot.p[j, r], foot.p[j, w], q_near]
+        steps[j] = _step(H[j], f[j], np.concatenate(A), np.concatenate(bound), np.concatenate(row_points),
+                         axes[j] if has_axis[j] else None, state.phi[b], step_m[j], config)
+    reverse_penetration = np.array([max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
+    penetration = np.maximum(np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1), reverse_penetration)
+    return steps, lost, penetration, rmse
+
+
 def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory, space: SearchSpace, ticr: bool,
-                    config: RegistrationConfig) -> dict[str, np.ndarray]:
-    """Register one batch of candidates: ``job`` = (B,) stones of ``inventory`` and (B, 4, 4) seed poses."""
+                    config: RegistrationConfig, keep_fraction: float = 1.0) -> dict[str, np.ndarray]:
+    """Register one batch of candidates: ``job`` = (B,) stones of ``inventory`` and (B, 4, 4) seed poses.
+
+    Coarse to fine (ARCHITECTURE.md): each candidate iterates on the first
+    ``coarse_sample_points`` of its samples (a uniform subsample: they are drawn at random)
+    until its pose settles (converges or stalls), then on all of them until it settles again.
+    """
     from scipy.spatial import cKDTree
 
     stone_index, T0 = job
-    points, normals, valid = inventory.points[stone_index], inventory.normals[stone_index], inventory.valid[stone_index]
-    length_scale_m = inventory.length_scale_m[stone_index]
     batch = len(T0)
-    T = T0.copy()
-    phi = np.full(batch, config.min_rotation_rad)
-    previous_axis = np.zeros((batch, 3))
+    width = inventory.points.shape[1]
+    coarse_width = min(width, config.coarse_sample_points) if config.coarse_sample_points else width
+    state = _ChunkState(T=T0.copy(), phi=np.full(batch, config.min_rotation_rad), previous_axis=np.zeros((batch, 3)),
+                        penetration=np.zeros(batch))
+    T = state.T
+    fine = np.full(batch, coarse_width == width)
+    since = np.zeros(batch, dtype=np.int64)  # the iteration the current (coarse or fine) stage started
     active = np.ones(batch, dtype=bool)
     converged = np.zeros(batch, dtype=bool)
     iterations = np.zeros(batch, dtype=np.int64)
     reason = np.full(batch, STOP_REASONS.index("iterations"), dtype=np.int8)
+    points, valid = inventory.points[stone_index], inventory.valid[stone_index]
     radius = np.sqrt((np.einsum("bpi,bpi->bp", points, points) * valid).max(axis=1))
-    # A point moves at most this far in one step (translation plus rotation about the centroid):
-    # only points that close to a boundary can reach it, so only they need a constraint row.
-    reach0 = config.max_step_rad * radius
-    penetration = np.zeros(batch)  # deepest penetration at the last iteration (both directions)
-    sin_convergence = config.convergence[1]
     least_penetration = np.full(batch, np.inf)
     least_penetration_iteration = np.zeros(batch, dtype=np.int64)
     tree = cKDTree(space.rigid_points) if ticr and len(space.rigid_points) else None
-    history = [T.copy()]  # poses at the start of recent iterations, for the stall test
+    history = [(0, T.copy())]  # (iteration, poses after it), recent ones, for the stall test
+    last_rmse = np.full(batch, np.inf)
+    shared = dict(stone_index=stone_index, inventory=inventory, space=space, tree=tree, radius=radius, ticr=ticr, config=config)
 
     for iteration in range(1, config.max_iterations + 1):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
             break
         iterations[idx] = iteration
-        step_m = np.full(batch, config.max_step_m)
-        if ticr:
-            step_m = np.clip(penetration, config.max_step_m, max(config.max_step_m, config.max_escape_step_m))
-        reach = step_m + reach0
-        foot = _foot_points(T[idx], points[idx], normals[idx], valid[idx], space, config)
-        c = T[idx, :3, 3]
-        rows = np.concatenate([np.cross(foot.p - c[:, None, :], foot.n_q), foot.n_q], axis=2)  # d(residual)/d(a, t), Eq. 9
-        if ticr:
-            weights = np.where(foot.on_rigid, config.rigid_weight, config.surface_weight) * foot.matched
-        else:
-            weights = foot.matched.astype(float)
-        weighted = rows * weights[..., None]
-        H = np.matmul(weighted.transpose(0, 2, 1), weighted) + 1e-9 * np.eye(6)
-        f = np.matmul(weighted.transpose(0, 2, 1), (weights * foot.d)[..., None])[..., 0]
+        groups = [g for g in (idx[~fine[idx]], idx[fine[idx]]) if len(g)]
+        outputs = [_group_steps(g, coarse_width if not fine[g[0]] else width, state, **shared) for g in groups]
+        idx = np.concatenate(groups)
+        steps, lost, now, rmse_now = (np.concatenate(parts) for parts in zip(*outputs))
+        last_rmse[idx] = np.where(lost, np.inf, rmse_now)
 
-        steps = np.zeros((len(idx), 6))
-        if ticr:
-            balanced, axes, counts = _equilibria(foot, c, length_scale_m[idx], config)
-            has_axis = (counts > 0) & ~balanced & (np.abs(axes).sum(axis=1) > 0)
-            reversed_ = has_axis & (np.einsum("bi,bi->b", axes, previous_axis[idx]) < 0)
-            phi[idx[reversed_]] *= 0.5  # omega reversed: halve the forced rotation (paper)
-            previous_axis[idx[has_axis]] = axes[has_axis]
-            near = (foot.d >= -reach[idx, None]) & valid[idx] & (foot.d <= config.match_distance_m)
-            rigid_rows = near & foot.on_rigid  # zero penetration into rigid objects
-            wall_rows = near & ~foot.on_rigid & (foot.d >= config.penetration_allowance_m - reach[idx, None])  # at most d_p
-            reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, stone_index[idx], T[idx], radius[idx], reach[idx])
-                       if tree is not None else [(np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)))] * len(idx))
-            reverse_penetration = np.array([max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
-            for j, b in enumerate(idx):
-                r, w = rigid_rows[j], wall_rows[j]
-                reverse_rows, phi_q, q_near = reverse[j]
-                # Penetrating points must come out (within one step's reach); the wall rows are
-                # scaled by psi so that, where the rows contradict, the rigid ones prevail.
-                A = [rows[j, r], config.surface_weight * rows[j, w], reverse_rows]
-                bound = [np.maximum(-foot.d[j, r] - config.clearance_m, -step_m[b]),
-                         config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[j, w], -step_m[b]),
-                         np.maximum(phi_q - config.clearance_m, -step_m[b])]
-                row_points = [foot.p[j, r], foot.p[j, w], q_near]
-                steps[j] = _step(H[j], f[j], np.concatenate(A), np.concatenate(bound), np.concatenate(row_points),
-                                 axes[j] if has_axis[j] else None, phi[b], step_m[b], config)
-        else:
-            empty = np.zeros((0, 6))
-            for j in range(len(idx)):
-                steps[j] = _step(H[j], f[j], empty, np.zeros(0), np.zeros((0, 3)), None, 0.0, config.max_step_m, config)
-
+        c = T[idx, :3, 3].copy()
         a, t = steps[:, :3], steps[:, 3:]
         T[idx, :3, :3] = _rotations(a) @ T[idx, :3, :3]  # rotate about the centroid, then translate
         T[idx, :3, 3] = c + t
         # Eq. 12-14 between iterations: |t| and sin |a| (the centroid moves by t, turns by |a|).
         angle = np.sqrt(np.einsum("bi,bi->b", a, a))
-        done = (np.sqrt(np.einsum("bi,bi->b", t, t)) < config.convergence[0]) & (np.sin(np.minimum(angle, np.pi / 2)) < sin_convergence)
-        lost = ~foot.matched.any(axis=1)  # nothing within d_i to register onto: no step was made
-        active[idx[lost]] = False
+        settled = (np.sqrt(np.einsum("bi,bi->b", t, t)) < config.convergence[0]) & (
+            np.sin(np.minimum(angle, np.pi / 2)) < config.convergence[1])
+        active[idx[lost]] = False  # nothing within d_i to register onto: no step was made
         reason[idx[lost]] = STOP_REASONS.index("lost")
-        done &= ~lost
-        converged[idx[done]] = True
-        active[idx[done]] = False
-        reason[idx[done]] = STOP_REASONS.index("converged")
-        # Stalled: back (within stall_tolerance) at a pose of 2 to stall_window iterations ago,
-        # i.e. cycling between constraints (a 2-cycle is the common case) or creeping.
+        settled &= ~lost
+        # Stalled: back (within stall_tolerance) at a pose of 2 to stall_window iterations ago in
+        # this stage, i.e. cycling between constraints (a 2-cycle is the common case) or creeping.
         stalled = np.zeros(len(idx), dtype=bool)
-        for before in history[:-1]:
+        for when, before in history[:-1]:
             moved = np.linalg.norm(T[idx, :3, 3] - before[idx, :3, 3], axis=1)
             turned = _sin_angle(T[idx, :3, :3] @ before[idx, :3, :3].transpose(0, 2, 1))
-            stalled |= (moved < config.stall_tolerance[0]) & (turned < config.stall_tolerance[1])
-        stalled &= active[idx]
-        active[idx[stalled]] = False
-        reason[idx[stalled]] = STOP_REASONS.index("stalled")
-        history.append(T.copy())
+            stalled |= (moved < config.stall_tolerance[0]) & (turned < config.stall_tolerance[1]) & (when >= since[idx])
+        stalled &= ~settled & ~lost
+        refine = (settled | stalled) & ~fine[idx]  # the coarse stage is over: go on with every sample point
+        fine[idx[refine]] = True
+        since[idx[refine]] = iteration
+        finished = ~refine & ~lost
+        converged[idx[settled & finished]] = True
+        active[idx[(settled | stalled) & finished]] = False
+        reason[idx[settled & finished]] = STOP_REASONS.index("converged")
+        reason[idx[stalled & finished]] = STOP_REASONS.index("stalled")
+        history.append((iteration, T.copy()))
         if len(history) > config.stall_window:
             history.pop(0)
         if ticr:
-            now = np.maximum(np.where(valid[idx] & foot.on_rigid, foot.d, 0.0).max(axis=1), reverse_penetration)
-            penetration[idx] = now
+            state.penetration[idx] = now
             improved = now < least_penetration[idx] - _PENETRATION_PROGRESS_M
             least_penetration[idx[improved]] = now[improved]
             least_penetration_iteration[idx[improved]] = iteration
@@ -655,9 +712,17 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
                 iteration - least_penetration_iteration[idx] >= config.stuck_iterations) & active[idx]
             active[idx[stuck]] = False
             reason[idx[stuck]] = STOP_REASONS.index("stuck")
+        if iteration == config.early_drop_iteration and keep_fraction < 1.0:
+            score = last_rmse + np.where(state.penetration > _RANK_PENETRATION_M, 1e3, 0.0)  # as RegistrationBatch.ranked
+            keep = max(1, int(np.ceil(keep_fraction * batch)))
+            threshold = np.partition(score, keep - 1)[keep - 1]
+            dropped = active & (score > threshold)
+            active[dropped] = False
+            reason[dropped] = STOP_REASONS.index("dropped")
 
+    normals = inventory.normals[stone_index]
     foot = _foot_points(T, points, normals, valid, space, config)
-    in_equilibrium, _, contacts = _equilibria(foot, T[:, :3, 3], length_scale_m, config)
+    in_equilibrium, _, contacts = _equilibria(foot, T[:, :3, 3], inventory.length_scale_m[stone_index], config)
     matched_count = foot.matched.sum(axis=1)
     rmse = np.sqrt(np.where(foot.matched, foot.d**2, 0.0).sum(axis=1) / np.maximum(matched_count, 1))
     rmse[matched_count == 0] = np.inf
