@@ -105,6 +105,41 @@ def test_upper_levels_are_dug_first():
     assert result.ok, result.reason
 
 
+def test_spill_on_a_finished_upper_level_is_dug_again_from_its_lane():
+    # The upper level is dug first; the lower lane's farthest cuts end at its maximum reach, at the upper level's
+    # edge, and their spill can land up the slope on it. Once every lane is done the planner compares the map with
+    # what it left and digs the raised cells again, from the upper lane (the lower one cannot reach them), even a
+    # sliver one cell deep that the median filter against LiDAR noise would hide.
+    survey = _field(extent=(-4.0, 0.0, 14.0, 18.0))
+    design = _pit(survey, [[4, 5], [7, 5], [7, 13.5], [4, 13.5]], 0.15)
+    machine, config = MachineConfig(), PlannerConfig()
+    planner = ExcavationPlanner(design, machine=machine, config=config, survey=survey)
+    assert len(planner.lane_d_m) == 2
+    finished = design.heights
+    assert planner.plan_cycle(finished, 0) is None and planner.stop_reason == "within tolerance"
+    x, _ = survey.cell_centres()
+    edge_d = planner.lane_d_m[0] + machine.reach_max_m  # where the upper lane's band begins
+    spilled = (planner.cell_lane == 1) & (planner.d_m < edge_d + 0.1) & (x > 5.0) & (x < 5.6)
+    assert spilled.sum() >= config.min_spilled_cells
+    after = finished.with_heights(finished.heights_m + 0.2 * spilled)
+    assert not np.any(planner.excess(after) > config.tolerance_m)  # the filtered map does not show it
+    assert planner.plan_cycle(after, 1) is None  # a finished level is not reopened from below
+    assert planner.can_clean_up
+    planner.reopen(after)
+    cycle = planner.plan_cycle(after, 1)
+    assert cycle is not None and cycle.lane == 1
+    on_path = path_frame(cycle.base_xy_m[None], planner.lane_paths[1], extend=True)
+    assert abs(on_path.d_m[0]) < 1e-9
+    reach = np.linalg.norm(cycle.dig.stations_xy_m - cycle.base_xy_m, axis=1)
+    assert reach.min() >= machine.reach_min_m - 1e-9 and reach.max() <= machine.reach_max_m + 1e-9
+    # The pass sweeps the raised cells: the blade (1 m) over them from beyond their far edge to their near edge.
+    frame = path_frame(cycle.dig.stations_xy_m, planner.line_m, extend=True)
+    assert frame.d_m.max() >= planner.d_m[spilled].max() - 0.05 and frame.d_m.min() <= planner.d_m[spilled].min() + 0.05
+    assert np.all(np.abs(frame.s_m - planner.s_m[spilled].mean()) < machine.bucket_width_m / 2)
+    none = ExcavationPlanner(design, machine=machine, config=dataclasses.replace(config, cleanup_rounds=0), survey=survey)
+    assert not none.can_clean_up
+
+
 def test_force_limit_makes_hard_soil_passes_shallower():
     floor = np.full(3, 9.0)
     surface = np.full(3, 10.0)

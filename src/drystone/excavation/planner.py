@@ -24,7 +24,11 @@ direction". Each cycle:
    terrain's signed distance field.
 
 The loop (`excavate`) repeats with a fresh measured map until no cell is above the design by
-more than the threshold or nothing more can be reached. The site (a real machine, or the soil
+more than the threshold or nothing more can be reached. Spill lands beside each cut, some of it on surface
+already finished (a strip given up, or the foot of a finished upper level, up the slope from the lower lane's
+farthest cuts, where nothing digs again); once every lane is done the site is surveyed and every strip still
+above the threshold, and every cell that rose since it was left, is dug again from its own lane (a clean-up
+round, `PlannerConfig.cleanup_rounds`). The site (a real machine, or the soil
 simulator `drystone.sim.soil.SoilSite`) is a small interface: ``measure`` and ``execute``.
 """
 
@@ -79,6 +83,18 @@ class PlannerConfig:
     """Give up on a strip after this many passes in a row that remove almost nothing."""
     min_progress_m3: float = 0.003
     """A pass that removes less than this makes no progress."""
+    cleanup_rounds: int = 2
+    """Clean-up rounds once every lane is done: a full survey, then every strip still above the threshold is tried
+    again from its own lane, upper levels first. They catch soil that fell back onto finished surface after it was
+    left (spill of later cuts beside it, or from the lower lane's farthest cuts onto the foot of a finished upper
+    level) and cells the cabin LiDAR saw wrongly (occluded since the last pass)."""
+    spill_rise_m: float = 0.05
+    """A cell that rose by more than this since its strip was left has had soil fall on it (the cabin LiDAR's
+    noise is 0.01 m per cell, so this is over three standard deviations of a difference of two scans); assumed."""
+    min_spilled_cells: int = 3
+    """Cells risen that much in a strip that make it work in a clean-up round. Spill at the foot of a finished level
+    lies in slivers one or two cells deep, which the median filter along the dig direction takes for noise: they
+    are dug from the unfiltered map."""
     max_cycles: int = 5000
     field_spacing_m: float = 0.4
     """Node spacing of the terrain distance field for air motions."""
@@ -89,6 +105,12 @@ class PlannerConfig:
             raise ValueError(f"tolerance_m must be positive, got {self.tolerance_m}")
         if not 0 <= self.strip_overlap < 0.9:
             raise ValueError(f"strip_overlap must be in [0, 0.9), got {self.strip_overlap}")
+        if not self.spill_rise_m > 0:
+            raise ValueError(f"spill_rise_m must be positive, got {self.spill_rise_m}")
+        if self.min_spilled_cells < 1:
+            raise ValueError(f"min_spilled_cells must be >= 1, got {self.min_spilled_cells}")
+        if self.cleanup_rounds < 0:
+            raise ValueError(f"cleanup_rounds must be >= 0, got {self.cleanup_rounds}")
         if self.max_cycles < 1:
             raise ValueError(f"max_cycles must be >= 1, got {self.max_cycles}")
 
@@ -360,6 +382,12 @@ class ExcavationPlanner:
         self.dig_axis = 0 if abs(chord[0]) >= abs(chord[1]) else 1
         """Grid axis (0: rows, y) closest to the dig direction, orthogonal to the design line."""
         self.closed_lanes: set[int] = set()
+        self.left_excess_m = np.full(grid.shape, np.inf)
+        """(ny, nx) the measured excess of each cell when its strip was last given up or its lane closed (inf: not
+        yet left); soil that lands there later (spill) is seen against it, and the strip re-planned."""
+        self.spilled = np.zeros(grid.shape, dtype=bool)
+        """(ny, nx) cells found risen since their strip was left: dug while above the threshold, unfiltered."""
+        self.cleanups = 0
         self.stuck_strips = 0
         self.failed: dict[tuple[int, int], int] = {}
         self.base_xy_m: np.ndarray | None = None
@@ -379,23 +407,12 @@ class ExcavationPlanner:
         """The next cycle, or None (``stop_reason`` says why) when nothing more is to be done."""
         config, machine = self.config, self.machine
         excess = self.excess(measured)
-        target = excess > config.tolerance_m
-        n_lanes = len(self.lane_d_m)
-        blocked = {key for key, count in self.failed.items() if count >= config.max_failed_attempts}
-        choice = None
-        for lane in range(n_lanes - 1, -1, -1):  # upper levels first
-            if lane in self.closed_lanes:
-                continue
-            here = target & (self.cell_lane == lane)
-            counts = np.bincount(self.cell_strip[here], minlength=self.n_strips)
-            busy = np.flatnonzero(counts >= config.min_target_cells)
-            open_strips = [j for j in busy if (lane, j) not in blocked]
-            if open_strips:
-                choice = (lane, int(open_strips[0]))
-                break
-            self.stuck_strips += len(busy)
-            self.closed_lanes.add(lane)  # a finished level is not reopened from below
+        raw = np.where(self.area, np.nan_to_num(measured.heights_m - self.design.heights.heights_m, nan=0.0), 0.0)
+        target = (excess > config.tolerance_m) | (self.spilled & (raw > config.tolerance_m))
+        choice = self._choose_strip(raw, target)
         if choice is None:
+            busy = np.unique(np.column_stack([self.cell_lane[target], self.cell_strip[target]]), axis=0, return_counts=True)
+            self.stuck_strips = int(np.sum(busy[1] >= config.min_target_cells))
             self.stop_reason = ("within tolerance" if not self.stuck_strips else
                                 f"nothing more can be reached ({self.stuck_strips} strips still above the threshold gave no progress)")
             return None
@@ -435,6 +452,54 @@ class ExcavationPlanner:
         self.last_dump_m = np.append(dump, dump_z)
         return Cycle(index=index, lane=lane, strip=strip, base_xy_m=base, heading=heading, dig=dig, dump_xy_m=dump,
                      to_dig=to_dig, to_dump=to_dump, base_move_m=moved, rough=rough)
+
+    def _choose_strip(self, excess: np.ndarray, target: np.ndarray) -> tuple[int, int] | None:
+        """(lane, strip) to dig next: the upper levels first, strips in order along the design line; None when done.
+
+        ``excess``: (ny, nx) measured minus designed heights, unfiltered; ``target``: (ny, nx) cells to dig."""
+        config = self.config
+        blocked = {key for key, count in self.failed.items() if count >= config.max_failed_attempts}
+        for lane in range(len(self.lane_d_m) - 1, -1, -1):
+            if lane in self.closed_lanes:
+                continue
+            here = target & (self.cell_lane == lane)
+            counts = np.bincount(self.cell_strip[here], minlength=self.n_strips)
+            spilled = np.bincount(self.cell_strip[here & self.spilled], minlength=self.n_strips)
+            busy = np.flatnonzero((counts >= config.min_target_cells) | (spilled >= config.min_spilled_cells))
+            for j in busy:
+                if (lane, j) in blocked:  # given up on: remember what was left, to see soil that falls there later
+                    left = (self.cell_lane == lane) & (self.cell_strip == j) & np.isinf(self.left_excess_m)
+                    self.left_excess_m[left] = excess[left]
+            open_strips = [j for j in busy if (lane, j) not in blocked]
+            if open_strips:
+                return lane, int(open_strips[0])
+            self.closed_lanes.add(lane)  # a finished level is not reopened from below while work remains there
+            left = (self.cell_lane == lane) & np.isinf(self.left_excess_m)
+            self.left_excess_m[left] = excess[left]
+        return None
+
+    @property
+    def can_clean_up(self) -> bool:
+        """True while clean-up rounds are left (the loop surveys the site and calls `reopen` when the planner stops)."""
+        return self.cleanups < self.config.cleanup_rounds
+
+    def reopen(self, measured: HeightMap) -> None:
+        """Begin a clean-up round on ``measured`` (a fresh full survey): every lane and strip may be dug again.
+
+        Spill lands beside each cut; where that is a strip already finished or given up (or, at the foot of a
+        finished upper level, up the slope from the lower lane's farthest cuts) nothing would dig it again. Cells
+        that rose by more than ``spill_rise_m`` since their strip was left are marked as spilled: they are dug
+        while above the threshold on the unfiltered map, as slivers one or two cells deep do not survive the
+        median filter.
+        """
+        config = self.config
+        raw = np.where(self.area, np.nan_to_num(measured.heights_m - self.design.heights.heights_m, nan=0.0), 0.0)
+        self.spilled |= (raw > config.tolerance_m) & (raw - self.left_excess_m > config.spill_rise_m)
+        self.left_excess_m[:] = np.inf
+        self.closed_lanes.clear()
+        self.failed.clear()
+        self.cleanups += 1
+        self.stop_reason = ""
 
     def _blade(self, tangent, heading, rough) -> tuple[np.ndarray, float]:
         # Angled cut: yaw the edge so that its trailing end, where shed soil falls, points along +s (not yet dug).
@@ -606,6 +671,12 @@ def excavate(
         start = time.perf_counter()
         cycle = planner.plan_cycle(measured, index)
         planning_s = time.perf_counter() - start
+        if cycle is None and planner.can_clean_up:
+            measured = fuse_scan(measured, site.measure(None))  # survey the whole site before the clean-up round
+            start = time.perf_counter()
+            planner.reopen(measured)
+            cycle = planner.plan_cycle(measured, index)
+            planning_s += time.perf_counter() - start
         if cycle is None:
             reason = planner.stop_reason
             break
