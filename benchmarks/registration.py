@@ -3,8 +3,9 @@ of one planner iteration's registration plus physics check.
 
     python benchmarks/registration.py [--seeds 10000] [--timing-seeds 20000] [--top 5000] [--workers 2]
 
-On a partially built freestanding wall (40 generated stones, fixed seed: a first course of 20, the
-other 20 the inventory) the rim and the seeds are computed once. Then:
+On a partially built freestanding wall (generated stones, fixed seed: a first course laid from
+``--course`` of them, ``--stones`` others in the inventory) the rim and the seeds are computed once.
+Then:
 
 1. the paper's comparison: the same ``--seeds`` seeds are registered by TICR and by plain ICP and
    every result is dropped in the physics engine (paper: 24.6 % versus 15.0 % survive, 1.6x);
@@ -32,7 +33,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10_000, help="seeds of the TICR/ICP survival comparison")
     parser.add_argument("--timing-seeds", type=int, default=20_000, help="seeds of the timed planner sequence (0: skip)")
     parser.add_argument("--top", type=int, default=5_000, help="n_top: registered candidates sent to physics")
-    parser.add_argument("--stones", type=int, default=40)
+    parser.add_argument("--stones", type=int, default=40, help="stones in the inventory (paper: 20 to 40)")
+    parser.add_argument("--course", type=int, default=20, help="stones the first course is laid from")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     args = parser.parse_args()
 
@@ -47,11 +49,11 @@ def main() -> None:
     from drystone.sim.stones import StoneGeneratorConfig, generate_stones
 
     start = time.perf_counter()
-    stones = digitize_generated(generate_stones(args.stones, seed=3, config=StoneGeneratorConfig(intermediate_axis_range_m=(0.4, 1.0))),
-                                id_prefix="w", workers=args.workers)
+    generated = generate_stones(args.course + args.stones, seed=3, config=StoneGeneratorConfig(intermediate_axis_range_m=(0.4, 1.0)))
+    stones = digitize_generated(generated, id_prefix="w", workers=args.workers)
     wall = example_wall("freestanding")
-    scene, used = lay_course(wall, Scene.flat_ground((-3.0, -4.0), (13.0, 4.0)), stones[: args.stones // 2])
-    inventory = [s for s in stones if all(s.id != u.id for u in used)]
+    scene, used = lay_course(wall, Scene.flat_ground((-3.0, -4.0), (13.0, 4.0)), stones[: args.course])
+    inventory = stones[args.course:]
     parts = ConvexPartsCache()
     for stone in stones:
         parts(stone)

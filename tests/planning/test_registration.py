@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from drystone.geometry.transforms import make_transform, rotation_about_axis, transform_points
-from drystone.planning.registration import STOP_REASONS, register, register_batch, search_space, stone_samples
+from drystone.planning.registration import STOP_REASONS, RegistrationConfig, register, register_batch, search_space, stone_samples
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallDesign, wall_from_design
 from drystone.stones.digitize import stone_from_mesh
@@ -141,3 +141,33 @@ def test_early_drop_stops_only_the_worse_candidates_and_leaves_the_others_unchan
     np.testing.assert_allclose(some.T_world_stone[~dropped], full.T_world_stone[~dropped], atol=1e-9)
     with pytest.raises(ValueError, match="keep_fraction"):
         register_batch([box], np.zeros(1, dtype=np.int64), poses[:1], space, keep_fraction=0.0)
+
+
+def test_a_stone_seeded_deep_between_two_others_is_lifted_out_not_left_stuck(box):
+    """Four placed boxes around a 0.4 m x 0.4 m pit; the 0.6 m x 0.5 m box is seeded down into it,
+    sunk into all four. No sideways motion or turn gets it out of all of them: it is lifted once
+    and registered down again, onto them, without penetration (the paper's TICR stays stuck)."""
+    import dataclasses
+
+    wall = wall_from_design(WallDesign(name="box", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=2.0, mean_thickness_m=1.5,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    for x, y in ((1.5, 0.0), (2.5, 0.0), (2.0, 0.45), (2.0, -0.45)):
+        scene = scene.with_stone(box, make_transform(np.eye(3), [x, y, 0.15]))
+    space = search_space(wall, scene)
+    T0 = make_transform(np.eye(3), [2.0, 0.0, 0.15])  # level with them, in the middle of the pit
+    lifted = register(box, T0, space)
+    assert lifted.penetration_m < 0.01 and lifted.stop_reason != "stuck"
+    stuck = register(box, T0, space, config=dataclasses.replace(RegistrationConfig(), lift_when_stuck=False))
+    assert stuck.penetration_m > 0.02
+
+
+def test_batches_in_worker_processes_give_what_one_process_gives(space, box):
+    import dataclasses
+
+    poses = np.array([make_transform(np.eye(3), [x, 0.0, 0.3]) for x in (1.2, 2.0, 2.8)])
+    config = dataclasses.replace(RegistrationConfig(), batch_size=1)
+    one = register_batch([box], np.zeros(3, dtype=np.int64), poses, space, config=config)
+    two = register_batch([box], np.zeros(3, dtype=np.int64), poses, space, config=config, workers=2)
+    np.testing.assert_allclose(one.T_world_stone, two.T_world_stone, atol=1e-12)
+    assert list(one.stop_reason) == list(two.stop_reason)

@@ -116,6 +116,9 @@ class RegistrationConfig:
     (a wedged stone: the final result reports its penetration, and it ranks last)."""
     stuck_penetration_m: float = 0.02
     """See ``stuck_iterations``."""
+    lift_when_stuck: bool = True
+    """The first time a candidate is stuck, lift it straight up by its penetration (plus d_c)
+    and go on registering, instead of giving up (not in the paper)."""
     equilibrium: EquilibriumConfig = field(default_factory=EquilibriumConfig)
 
 
@@ -660,6 +663,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     tree = cKDTree(space.rigid_points) if ticr and len(space.rigid_points) else None
     history = [(0, T.copy())]  # (iteration, poses after it), recent ones, for the stall test
     last_rmse = np.full(batch, np.inf)
+    lifted = np.zeros(batch, dtype=bool)
     shared = dict(stone_index=stone_index, inventory=inventory, space=space, tree=tree, radius=radius, ticr=ticr, config=config)
 
     for iteration in range(1, config.max_iterations + 1):
@@ -710,6 +714,15 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             least_penetration_iteration[idx[improved]] = iteration
             stuck = (now > config.stuck_penetration_m) & (
                 iteration - least_penetration_iteration[idx] >= config.stuck_iterations) & active[idx]
+            if config.lift_when_stuck:
+                # A wedged stone's way out is up (its neighbours close in below it): lift it once by
+                # its penetration and let registration bring it back down onto them.
+                lift = stuck & ~lifted[idx]
+                T[idx[lift], 2, 3] += now[lift] + config.contact_distance_m
+                lifted[idx[lift]] = True
+                least_penetration[idx[lift]] = np.inf
+                least_penetration_iteration[idx[lift]] = iteration
+                stuck &= ~lift
             active[idx[stuck]] = False
             reason[idx[stuck]] = STOP_REASONS.index("stuck")
         if iteration == config.early_drop_iteration and keep_fraction < 1.0:
