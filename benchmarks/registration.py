@@ -72,9 +72,10 @@ def main() -> None:
     print(f"rim and {len(seeds)} seeds in {seeding:.1f} s; search-space fields and physics world in {fields:.1f} s")
 
     count = min(args.seeds, len(seeds))
-    print(f"\n1. survival of {count} seeds, every registered candidate dropped")
     survival = {}
-    for method in ("ticr", "icp"):
+    if count:
+        print(f"\n1. survival of {count} seeds, every registered candidate dropped")
+    for method in ("ticr", "icp") if count else ():
         start = time.perf_counter()
         result = register_batch(inventory, seeds.stone_index[:count], seeds.T_world_stone[:count], space, method=method,
                                 samples=samples, workers=args.workers)
@@ -91,8 +92,9 @@ def main() -> None:
               f"mean {result.iterations.mean():.1f} iterations; stops: "
               + ", ".join(f"{name} {stops[name]}" for name in STOP_REASONS if stops[name]))
         print(f"        physics {simulated:.1f} s ({1000 * simulated * args.workers / count:.2f} ms/drop/core)")
-    ratio = survival["ticr"] / survival["icp"] if survival["icp"] > 0 else float("inf")
-    print(f"  ratio TICR/ICP {ratio:.2f} (paper 24.6 % / 15.0 % = 1.64; goals: ratio >= 1.6, TICR >= 25 %)")
+    if count:
+        ratio = survival["ticr"] / survival["icp"] if survival["icp"] > 0 else float("inf")
+        print(f"  ratio TICR/ICP {ratio:.2f} (paper 24.6 % / 15.0 % = 1.64; goals: ratio >= 1.6, TICR >= 25 %)")
 
     if args.timing_seeds:
         count = min(args.timing_seeds, len(seeds))

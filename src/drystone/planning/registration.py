@@ -33,6 +33,7 @@ microseconds in C) run in a Python loop; batches can be spread over processes.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -326,7 +327,8 @@ def register_batch(
     points, normals, valid = _pad_samples(samples)
     inventory = _Inventory(points=points, normals=normals, valid=valid,
                            length_scale_m=np.array([0.5 * float(s.form.dimensions_m[0]) for s in stones]),
-                           fields=tuple(s.distance_field for s in stones))
+                           fields=tuple(s.distance_field for s in stones),
+                           half_extents_m=np.array([np.abs(s.vertices).max(axis=0) for s in stones]))
 
     out = _empty_batch(count)
     chunks = [np.arange(start, min(start + config.batch_size, count)) for start in range(0, count, config.batch_size)]
@@ -357,6 +359,9 @@ class _Inventory:
     """(S,) L of Eq. 7's torque weighing: half the stone's longest dimension."""
     fields: tuple[DistanceField, ...]
     """The stones' own distance fields (from digitization), stone frames."""
+    half_extents_m: np.ndarray
+    """(S, 3) half the extent of each stone's axis-aligned box in its frame (about its centroid:
+    the largest |coordinate| of its vertices along each axis)."""
 
 
 def _empty_batch(count: int) -> dict[str, np.ndarray]:
@@ -526,8 +531,9 @@ def _rotations(a: np.ndarray) -> np.ndarray:
     return np.eye(3) + sin * K + (1.0 - cos) * (K @ K)
 
 
-def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField], stone_index: np.ndarray, T: np.ndarray,
-                  radius_m: np.ndarray, reach_m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField], half_extents_m: np.ndarray,
+                  stone_index: np.ndarray, T: np.ndarray, radius_m: np.ndarray,
+                  reach_m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Non-penetration rows for the rigid points near each candidate, against its own field.
 
     The candidate at pose T has signed distance phi(q) at a rigid point q and outward gradient g
@@ -537,27 +543,30 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField
     points within ``reach_m`` of the stone (those a step can reach); fields are sampled once per
     stone for all its candidates."""
     c = T[:, :3, 3]
-    found = tree.query_ball_point(c, radius_m + reach_m)
-    counts = np.array([len(f) for f in found])
+    found = tree.query_ball_point(c, radius_m + reach_m, return_sorted=False)
+    counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
+    index = np.fromiter(itertools.chain.from_iterable(found), dtype=np.int64, count=int(counts.sum()))
     owner = np.repeat(np.arange(len(T)), counts)
-    q = rigid_points[np.concatenate([np.asarray(f, dtype=np.int64) for f in found])] if counts.sum() else np.zeros((0, 3))
-    local = np.einsum("ki,kij->kj", q - c[owner], T[owner, :3, :3])
+    q = rigid_points[index]
+    R = T[owner, :3, :3]
+    local = np.matmul((q - c[owner])[:, None, :], R)[:, 0, :]  # R^T (q - c): the stone's frame
+    # Only points within reach of the stone's box can reach the stone in one step.
+    inside = np.all(np.abs(local) <= half_extents_m[stone_index[owner]] + reach_m[owner, None], axis=1)
+    q, local, owner, R = q[inside], local[inside], owner[inside], R[inside]
     phi = np.empty(len(q))
     gradient = np.empty((len(q), 3))
     stones = stone_index[owner]
-    for stone in np.unique(stones):
-        mine = stones == stone
+    order = np.argsort(stones, kind="stable")
+    bounds = np.searchsorted(stones[order], np.arange(len(fields) + 1))
+    for stone in np.flatnonzero(np.diff(bounds)):
+        mine = order[bounds[stone]:bounds[stone + 1]]
         phi[mine], gradient[mine] = fields[stone].sample(local[mine])
-    g = np.einsum("kij,kj->ki", T[owner, :3, :3], gradient)
-    rows = np.concatenate([np.cross(q - c[owner], g), g], axis=1)
     near = phi <= reach_m[owner]
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    out = []
-    for b in range(len(T)):
-        keep = slice(bounds[b], bounds[b + 1])
-        mask = near[keep]
-        out.append((rows[keep][mask], phi[keep][mask], q[keep][mask]))
-    return out
+    q, phi, owner = q[near], phi[near], owner[near]
+    g = np.einsum("kij,kj->ki", R[near], gradient[near])
+    rows = np.concatenate([np.cross(q - c[owner], g), g], axis=1)
+    splits = np.cumsum(np.bincount(owner, minlength=len(T)))[:-1]
+    return list(zip(np.split(rows, splits), np.split(phi, splits), np.split(q, splits)))
 
 
 @dataclass
@@ -614,7 +623,7 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     near = (foot.d >= -reach[:, None]) & valid & (foot.d <= config.match_distance_m)
     rigid_rows = near & foot.on_rigid  # zero penetration into rigid objects
     wall_rows = near & ~foot.on_rigid & (foot.d >= config.penetration_allowance_m - reach[:, None])  # at most d_p
-    reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, stones, T[idx], radius[idx], reach)
+    reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stones, T[idx], radius[idx], reach)
                if tree is not None else [(np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)))] * len(idx))
     for j, b in enumerate(idx):
         r, w = rigid_rows[j], wall_rows[j]
@@ -742,7 +751,8 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     penetration = np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1).clip(min=0.0)
     if len(space.rigid_points):
         tree = tree if tree is not None else cKDTree(space.rigid_points)
-        reverse = _reverse_rows(tree, space.rigid_points, inventory.fields, stone_index, T, radius, np.zeros(batch))
+        reverse = _reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stone_index, T, radius,
+                                np.zeros(batch))
         penetration = np.maximum(penetration, [max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
     return dict(T_world_stone=T, converged=converged, iterations=iterations, rmse_m=rmse, in_equilibrium=in_equilibrium,
                 penetration_m=penetration, contacts=contacts, stop_reason=reason)
