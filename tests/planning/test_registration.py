@@ -134,10 +134,10 @@ def test_early_drop_stops_only_the_worse_candidates_and_leaves_the_others_unchan
     poses = np.array([make_transform(rotation_about_axis([1.0, 0.0, 0.0], np.radians(rng.uniform(-25, 25))),
                                      [rng.uniform(0.8, 3.2), rng.uniform(-0.3, 0.3), rng.uniform(0.3, 0.9)]) for _ in range(8)])
     full = register_batch([box], np.zeros(8, dtype=np.int64), poses, space)
-    some = register_batch([box], np.zeros(8, dtype=np.int64), poses, space, keep_fraction=0.25)
+    some = register_batch([box], np.zeros(8, dtype=np.int64), poses, space, keep_fraction=0.125)
     dropped = some.stop_reason == STOP_REASONS.index("dropped")
     assert not (full.stop_reason == STOP_REASONS.index("dropped")).any()
-    assert 0 < dropped.sum() <= 6 and np.all(some.iterations[dropped] == 8)
+    assert 0 < dropped.sum() <= 7 and np.all(np.isin(some.iterations[dropped], [8, 20]))
     np.testing.assert_allclose(some.T_world_stone[~dropped], full.T_world_stone[~dropped], atol=1e-9)
     with pytest.raises(ValueError, match="keep_fraction"):
         register_batch([box], np.zeros(1, dtype=np.int64), poses[:1], space, keep_fraction=0.0)

@@ -178,9 +178,7 @@ def register_and_check(
 
     stone_index = np.asarray(stone_index, dtype=np.int64)
     executor = executor if executor is not None else LocalExecutor(workers)
-    # Only the top n_top are wanted: keep twice their share when dropping early (a margin for
-    # candidates whose RMSE ranks change after the early-drop iteration).
-    keep = min(1.0, 2.0 * top / max(1, len(stone_index)))
+    keep = min(1.0, top / max(1, len(stone_index)))  # only the top n_top are wanted (RegistrationConfig.early_drops)
     first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, executor=executor,
                            keep_fraction=keep, progress=report("registration 1"))
     ranked = first.ranked()

@@ -98,9 +98,12 @@ class RegistrationConfig:
     gets out in two steps instead of five)."""
     batch_size: int = 256
     """Candidates registered together (memory grows as batch_size x max_sample_points)."""
-    early_drop_iteration: int = 8
-    """With ``keep_fraction`` < 1 (:func:`register_batch`), at this iteration each batch stops the
-    candidates outside its best keep_fraction by (penetrating, foot-point RMSE)."""
+    early_drops: tuple[tuple[int, float], ...] = ((8, 2.0),)
+    """With ``keep_fraction`` < 1 (:func:`register_batch`): at each (iteration, margin) every
+    batch stops the candidates outside its best margin x keep_fraction by (penetrating,
+    foot-point RMSE), as RegistrationBatch.ranked orders them. The margins leave room for ranks
+    that change later (a second stage, (20, 1.25), measured no faster: by then most of the
+    others have stopped on their own)."""
     coarse_sample_points: int = 200
     """Coarse to fine: a candidate registers on this many of its sample points until its pose
     settles, then on all of them (0: always all)."""
@@ -298,7 +301,7 @@ def register_batch(
             receives the search space once), when no ``executor`` is given.
         executor: where the batches run (:mod:`drystone.planning.executor`).
         keep_fraction: in (0, 1]: only this best fraction is wanted (the caller keeps the top
-            n_top by RMSE): at ``config.early_drop_iteration`` the others stop ("dropped"; the
+            n_top by RMSE): at ``config.early_drops`` the clearly worse ones stop ("dropped"; the
             paper registers every seed to the end). 1: none is dropped.
         progress: called with (candidates done, total) after each batch.
 
@@ -734,9 +737,10 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
                 stuck &= ~lift
             active[idx[stuck]] = False
             reason[idx[stuck]] = STOP_REASONS.index("stuck")
-        if iteration == config.early_drop_iteration and keep_fraction < 1.0:
+        margin = dict(config.early_drops).get(iteration)
+        if margin is not None and keep_fraction * margin < 1.0:
             score = last_rmse + np.where(state.penetration > _RANK_PENETRATION_M, 1e3, 0.0)  # as RegistrationBatch.ranked
-            keep = max(1, int(np.ceil(keep_fraction * batch)))
+            keep = max(1, int(np.ceil(keep_fraction * margin * batch)))
             threshold = np.partition(score, keep - 1)[keep - 1]
             dropped = active & (score > threshold)
             active[dropped] = False
