@@ -188,10 +188,16 @@ def candidate_conflicts(
         apart = np.any((lower_w[near[:, 0]] > upper_w[near[:, 1]]) | (lower_w[near[:, 1]] > upper_w[near[:, 0]]), axis=1)
         near = near[~apart]
     if len(near):
-        # Test both directions: probes of a in b's field and of b in a's field.
-        hit = _probes_inside(stones, stone_index, T_world_stone, probes, boxes, near[:, 0], near[:, 1], config)
-        rest = ~hit
-        hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probes, boxes, near[rest, 1], near[rest, 0], config)
+        # Test both directions: probes of a in b's field and of b in a's field; first with every
+        # 16th probe (most overlapping pairs show it there), then the rest with all of them.
+        # The answer is that of the full probe sets: a coarse hit is a hit of the full set.
+        coarse = {s: p[::_COARSE_PROBE_STRIDE] for s, p in probes.items()}
+        hit = np.zeros(len(near), dtype=bool)
+        for probe_set in (coarse, probes):
+            for first, second in ((0, 1), (1, 0)):
+                rest = np.flatnonzero(~hit)
+                hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probe_set, boxes, near[rest, first],
+                                           near[rest, second], config)
         pairs.append(near[hit])
 
     out = np.concatenate(pairs)
@@ -288,6 +294,9 @@ def _probes_inside(
     return out
 
 
+_COARSE_PROBE_STRIDE = 16
+"""The coarse first pass of `candidate_conflicts` tests every this-many-th probe point (1,650
+crowded seeds, 228k conflicts: 52 s with all probes at once, 31 s with a stride of 4, 17 s with 16)."""
 _CHUNK_POINTS = 1_000_000
 """Probe points transformed at once in `_probes_inside` (24 MB of float64 coordinates)."""
 
