@@ -38,6 +38,18 @@ def _progress():
                     console=_console(), transient=False)
 
 
+def _stage_progress(bar):
+    """A ``progress(stage, done, total)`` callback drawing one bar per stage on ``bar``."""
+    tasks: dict[str, int] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total)
+        bar.update(tasks[stage], completed=done)
+
+    return progress
+
+
 def _summary_table(rows: list[dict], title: str):
     from rich.table import Table
 
@@ -301,13 +313,7 @@ def cmd_plan_register(args: argparse.Namespace) -> int:
             bar.advance(task)
         space = search_space(wall, scene)
         world = physics_world(scene, parts)
-        tasks: dict[str, int] = {}
-
-        def progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+        progress = _stage_progress(bar)
         start = time.perf_counter()
         checked = register_and_check(stones, seeds.stone_index, seeds.T_world_stone, space, world, parts, top=args.top,
                                      passes=args.passes, workers=args.workers or (os.cpu_count() or 1), progress=progress)
@@ -332,13 +338,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     config = PlannerConfig(seeding=SeedingConfig(max_seeds=args.seeds), top=args.top, passes=args.passes, seed=args.seed)
     parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
     with _progress() as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+        progress = _stage_progress(bar)
         result = plan(scene, wall, stones, config=config, parts=parts, executor=LocalExecutor(args.workers),
                       progress=progress)
     paths = write_plan(args.out, wall, scene, result, stones)

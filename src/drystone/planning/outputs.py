@@ -46,6 +46,24 @@ def write_wall(wall: WallTarget, out_dir: str | Path) -> dict:
     return summary
 
 
+def _wall_scene(wall: WallTarget, scene: Scene):
+    """A trimesh scene of M_b (transparent), the ground and the placed stones, to add to."""
+    import trimesh
+
+    glb = trimesh.Scene()
+    volume = wall.to_trimesh()
+    volume.visual.face_colors = COLOURS["wall"]
+    glb.add_geometry(volume, geom_name="bounding_volume")
+    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
+    ground.visual.face_colors = COLOURS["ground"]
+    glb.add_geometry(ground, geom_name="ground")
+    for index, placed in enumerate(scene.placed, start=1):
+        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
+        mesh.visual.face_colors = COLOURS["stone"]
+        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    return glb
+
+
 def write_seeding(
     out_dir: str | Path, wall: WallTarget, scene: Scene, rim: Rim, seeds: Seeds, stones: Sequence[Stone], *, sample: int = 20
 ) -> list[Path]:
@@ -69,17 +87,7 @@ def write_seeding(
     cloud = trimesh.PointCloud(rim.points, colors=colours)
     paths.append(atomic_write_bytes(out / "rim.ply", cloud.export(file_type="ply")))
 
-    glb = trimesh.Scene()
-    volume = wall.to_trimesh()
-    volume.visual.face_colors = COLOURS["wall"]
-    glb.add_geometry(volume, geom_name="bounding_volume")
-    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
-    ground.visual.face_colors = COLOURS["ground"]
-    glb.add_geometry(ground, geom_name="ground")
-    for index, placed in enumerate(scene.placed, start=1):
-        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
-        mesh.visual.face_colors = COLOURS["stone"]
-        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    glb = _wall_scene(wall, scene)
     if len(rim.points):
         glb.add_geometry(trimesh.load_path(np.vstack([rim.points, rim.points[:1]])), geom_name="rim_path")
         for k in np.flatnonzero(rim.is_key):
@@ -111,17 +119,7 @@ def write_candidates(out_dir: str | Path, wall: WallTarget, scene: Scene, checke
                         translation_m=np.array([d.translation_m for d in checked.drops]),
                         rotation_deg=np.array([d.rotation_deg for d in checked.drops]))
     paths = [atomic_write_bytes(out / "candidates.npz", buffer.getvalue())]
-    glb = trimesh.Scene()
-    volume = wall.to_trimesh()
-    volume.visual.face_colors = COLOURS["wall"]
-    glb.add_geometry(volume, geom_name="bounding_volume")
-    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
-    ground.visual.face_colors = COLOURS["ground"]
-    glb.add_geometry(ground, geom_name="ground")
-    for index, placed in enumerate(scene.placed, start=1):
-        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
-        mesh.visual.face_colors = COLOURS["stone"]
-        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    glb = _wall_scene(wall, scene)
     survivors = np.flatnonzero(checked.survived)
     for rank, k in enumerate(survivors[np.argsort(checked.rmse_m[survivors], kind="stable")][:sample]):
         stone = stones[int(checked.stone_index[k])]
@@ -145,17 +143,7 @@ def write_plan(out_dir: str | Path, wall: WallTarget, scene: Scene, result: Plan
                                                                                 "gap": result.subset_gap},
               "rejections": {name: int((result.rejection == k).sum()) for k, name in enumerate(REJECTIONS)}}
     paths = [atomic_write_bytes(out / "placements.json", json.dumps(record, indent=2).encode())]
-    glb = trimesh.Scene()
-    volume = wall.to_trimesh()
-    volume.visual.face_colors = COLOURS["wall"]
-    glb.add_geometry(volume, geom_name="bounding_volume")
-    ground = trimesh.Trimesh(scene.ground_vertices, scene.ground_faces, process=False)
-    ground.visual.face_colors = COLOURS["ground"]
-    glb.add_geometry(ground, geom_name="ground")
-    for index, placed in enumerate(scene.placed, start=1):
-        mesh = trimesh.Trimesh(placed.low_vertices_world(), placed.stone.low_faces, process=False)
-        mesh.visual.face_colors = COLOURS["stone"]
-        glb.add_geometry(mesh, geom_name=f"placed_{index}_{placed.stone.id}")
+    glb = _wall_scene(wall, scene)
     by_id = {s.id: s for s in stones}
     for rank, placement in enumerate(result.placements):
         stone = by_id[placement.stone_id]
