@@ -11,9 +11,9 @@ from drystone.geometry.io import write_points
 from drystone.twin.database import Inventory
 
 
-def test_run_builds_an_inventory(tmp_path, capsys):
+def test_inventory_simulate_builds_an_inventory(tmp_path, capsys):
     db = tmp_path / "site.db"
-    assert main(["run", "--count", "2", "--seed", "3", "--workers", "1", "--db", str(db)]) == 0
+    assert main(["inventory", "simulate", "--count", "2", "--seed", "3", "--workers", "1", "--db", str(db)]) == 0
     out = capsys.readouterr().out
     assert "2 stones added" in out and "median volume error" in out
     with Inventory(db) as inventory:
@@ -89,7 +89,7 @@ def test_wall_build_and_seed_planning(tmp_path, capsys):
     assert summary["watertight"] and summary["volume_m3"] == pytest.approx(68.0, rel=1e-6)
     assert trimesh.load(tmp_path / "wall" / "bounding_volume.ply").is_watertight
     db = str(tmp_path / "site.db")
-    assert main(["run", "--count", "2", "--workers", "1", "--db", db]) == 0
+    assert main(["inventory", "simulate", "--count", "2", "--workers", "1", "--db", db]) == 0
     capsys.readouterr()
     assert main(["plan", "seeds", "--wall", design, "--db", db, "--out", str(tmp_path / "seeds")]) == 0
     assert "seeds from 2 stones" in capsys.readouterr().out

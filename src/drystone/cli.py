@@ -1,9 +1,11 @@
 """The ``drystone`` command. Each subcommand parses, calls one library function, writes output.
 
-    drystone run                          the main job on its embedded defaults
+    drystone run                          the main job on its embedded defaults: a small wall built in simulation
+    drystone build --wall DESIGN.toml     build a wall in simulation, closed loop; --resume continues one
+    drystone probe | report               stability probing; the checks and the report of a build
     drystone stones generate|scan         procedural stones and simulated in-hand scans
     drystone digitize SCAN...             scans to stones in the inventory
-    drystone inventory import|list|show|export
+    drystone inventory simulate|import|list|show|export
     drystone terrain design DESIGN.toml --survey SURVEY.asc   a designed height map
     drystone excavate --survey SURVEY.asc --design DESIGN.toml  plan and dig it on simulated soil, with a report
 """
@@ -75,7 +77,127 @@ def _load_digitize_config(path):
     return load_config(DigitizeConfig, path)
 
 
+DEMO = {"wall": "demo", "stones": 40, "size_range": (0.3, 0.55), "inventory_min": 20, "inventory_max": 24,
+        "seeds": 3000, "top": 600, "passes": 1}
+"""The main job's embedded defaults: a 3 m x 1 m wall from 40 site stones, in under 10 minutes on 2 cores."""
+
+
+def _build_progress(console):
+    """A ``progress(what, figures)`` callback for the construction loop: one status line per event."""
+    import time
+
+    start = time.perf_counter()
+
+    def progress(what: str, figures: dict) -> None:
+        elapsed = time.perf_counter() - start
+        if what == "placed":
+            top, height = figures["top_m"], figures["design_height_m"]
+            eta = elapsed * (height - top) / top if 0 < top < height else 0.0
+            removed = f", {figures['removed']} taken out" if figures["removed"] else ""
+            console.print(f"[{elapsed:6.0f} s] placed {figures['stone']} (step {figures['step']}, error "
+                          f"{100 * figures['error_m']:.0f} cm{removed}): {figures['placed']} stones in the wall, top at "
+                          f"{top:.2f} of {height:.2f} m, ETA ~{eta / 60:.0f} min")
+        elif what == "planned":
+            console.print(f"[{elapsed:6.0f} s] planner iteration {figures['iteration']}: {figures['placements']} placements "
+                          f"in {figures['seconds']:.0f} s" + (f" ({figures['reason']})" if figures["reason"] else ""))
+        elif what == "inventory" and "picking" in figures:
+            console.print(f"[{elapsed:6.0f} s] picking, scanning and storing {figures['picking']} stones "
+                          f"({figures['inventory']} in the inventory)")
+        elif what == "finished":
+            console.print(f"[{elapsed:6.0f} s] {figures['status']}: {figures['reason']}")
+
+    return progress
+
+
+def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int:
+    from drystone.construction.loop import BuildConfig, build_wall, resume_build
+    from drystone.construction.assessment import assess_and_report
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.planning.wall import example_design, load_wall_design
+    from drystone.twin.database import Inventory
+
+    console = _console()
+    defaults = defaults or {}
+    parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
+    with Inventory(args.db) as database:
+        if args.resume is not None:
+            build_id = None if args.resume == "latest" else int(args.resume)
+            console.print(f"drystone {__version__}: resuming build {args.resume} in {database.url}")
+            outcome = resume_build(database, build_id, parts=parts, workers=args.workers, progress=_build_progress(console))
+        else:
+            wall = getattr(args, "wall", None) or defaults.get("wall")
+            if not wall:
+                raise DrystoneError("build needs --wall DESIGN.toml (or --resume)")
+            design = example_design(wall) if wall in ("demo", "freestanding", "retaining_curved") and not Path(wall).exists() \
+                else load_wall_design(wall)
+            size = tuple(args.size_range) if args.size_range else defaults.get("size_range", (0.4, 1.0))
+            config = BuildConfig(site_stones=args.stones or defaults.get("stones", 60), stone_size_range_m=size,
+                                 inventory_min=args.inventory_min or defaults.get("inventory_min", 20),
+                                 inventory_max=args.inventory_max or defaults.get("inventory_max", 40), seed=args.seed,
+                                 planner_seeds=args.seeds or defaults.get("seeds", 20_000),
+                                 planner_top=args.top or defaults.get("top", 5_000),
+                                 planner_passes=args.passes or defaults.get("passes", 2),
+                                 simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations)
+            console.print(f"drystone {__version__}: building {design.name!r} ({design.max_height_m:.1f} m high) from "
+                          f"{config.site_stones} site stones into {database.url}")
+            outcome = build_wall(design, database=database, config=config, parts=parts, workers=args.workers,
+                                 progress=_build_progress(console))
+        console.print(f"build {outcome.build_id} {outcome.status}: {outcome.reason}; {outcome.placed} stones in the wall "
+                      f"after {outcome.iterations} planner iterations, {outcome.compute_s / 60:.1f} min of compute")
+        if args.out:
+            paths = assess_and_report(database, outcome.build_id, args.out, parts=parts)
+            console.print(f"report: {', '.join(str(p) for p in paths.values())}")
+    return 0 if outcome.status != "stopped" else 1
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    return _run_build(args)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    return _run_build(args, defaults=DEMO)
+
+
+def _build_id(database, build: int | None) -> int:
+    builds = database.builds()
+    if not builds:
+        raise DrystoneError(f"no build in {database.url}")
+    return int(builds[-1]["id"]) if build is None else int(build)
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    from drystone.construction.assessment import probe_build
+    from drystone.construction.probing import ProbeConfig
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.twin.database import Inventory
+
+    with Inventory(args.db, create=False) as database:
+        build_id = _build_id(database, args.build)
+        summary = probe_build(database, build_id, parts=ConvexPartsCache(_cache_directory(args.db) / "convex"),
+                              config=ProbeConfig(threshold_weight_fraction=args.threshold, directions=args.directions))
+    console = _console()
+    console.print(f"build {build_id}: probed {summary['probed']} stones in {summary['directions']} directions at "
+                  f"{args.threshold:g} x their weight; {summary['moved']} moved ({summary['slip']} slipped, {summary['rock']} rocked)")
+    for stone in summary["stones"]:
+        console.print(f"  {stone['stone_id']}: {stone['kind']} at {stone['force_N']:.0f} N "
+                      f"({stone['force_over_weight']:.2f} x its weight)" if stone["force_N"] is not None else f"  {stone['stone_id']}: {stone['kind']}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from drystone.construction.assessment import assess_and_report
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.twin.database import Inventory
+
+    with Inventory(args.db, create=False) as database:
+        build_id = _build_id(database, args.build)
+        paths = assess_and_report(database, build_id, args.out, parts=ConvexPartsCache(_cache_directory(args.db) / "convex"),
+                                  probe=not args.no_probe)
+    _console().print(f"build {build_id}: wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def cmd_inventory_simulate(args: argparse.Namespace) -> int:
     from drystone.construction.inventory import build_simulated_inventory
     from drystone.twin.database import Inventory
 
@@ -421,12 +543,44 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--db", help="database URL or SQLite file (default: $DRYSTONE_DB or ./drystone.db)")
         return p
 
-    run = with_db(commands.add_parser("run", help="the main job on its embedded defaults: a simulated inventory"))
-    run.add_argument("--count", type=int, default=6, help="stones to generate, scan and digitize (default 6)")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
-    run.add_argument("--config", help="TOML file overriding digitization settings")
+    def with_build(p: argparse.ArgumentParser, *, main_job: bool) -> argparse.ArgumentParser:
+        with_db(p)
+        if not main_job:
+            p.add_argument("--wall", help="the wall design (TOML), or a shipped one: demo, freestanding, retaining_curved")
+        p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 40)")
+        p.add_argument("--size-range", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                       help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.3 0.55)")
+        p.add_argument("--inventory-min", type=int, default=None, help="inventory topped up to this before each iteration (20)")
+        p.add_argument("--inventory-max", type=int, default=None, help="and to this when the planner finds nothing (40)")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--seeds", type=int, default=None, help="planner seeds per iteration (default 20000; demo 3000)")
+        p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")
+        p.add_argument("--passes", type=int, choices=(1, 2), default=None, help="registration+physics passes (2; demo 1)")
+        p.add_argument("--perfect-scan", action="store_true", help="digitize from the true meshes instead of simulated scans")
+        p.add_argument("--max-iterations", type=int, default=200, help="planner iterations in this run (it can be resumed)")
+        p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+        p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="BUILD_ID",
+                       help="continue an interrupted build (default: the latest running one)")
+        p.add_argument("--out", default="drystone-run" if main_job else None, help="folder for the report")
+        return p
+
+    run = with_build(commands.add_parser(
+        "run", help="the main job on its embedded defaults: build a 3 m x 1 m wall in simulation, with its report"),
+        main_job=True)
     run.set_defaults(func=cmd_run)
+    build_command = with_build(commands.add_parser("build", help="build a wall in simulation, closed loop (resumable)"),
+                       main_job=False)
+    build_command.set_defaults(func=cmd_build)
+    probe = with_db(commands.add_parser("probe", help="push a build's stones in physics; report those that slip or rock"))
+    probe.add_argument("--build", type=int, default=None, help="build id (default: the latest)")
+    probe.add_argument("--threshold", type=float, default=0.3, help="push force as a fraction of each stone's weight (0.3)")
+    probe.add_argument("--directions", type=int, default=8, help="horizontal push directions (8)")
+    probe.set_defaults(func=cmd_probe)
+    report = with_db(commands.add_parser("report", help="check a build (at rest, probing, global checks) and write its report"))
+    report.add_argument("--build", type=int, default=None, help="build id (default: the latest)")
+    report.add_argument("--out", default="drystone-report", help="folder for report.json, report.html, wall.glb")
+    report.add_argument("--no-probe", action="store_true", help="skip stability probing")
+    report.set_defaults(func=cmd_report)
 
     stones = commands.add_parser("stones", help="procedural stones and simulated scans").add_subparsers(dest="stones", required=True)
     generate = stones.add_parser("generate", help="write procedural stone meshes (metres) and a manifest")
@@ -495,6 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
     register.set_defaults(func=cmd_plan_register)
 
     inventory = commands.add_parser("inventory", help="the stone inventory").add_subparsers(dest="inventory", required=True)
+    simulate = with_db(inventory.add_parser("simulate", help="generate, scan in hand, digitize and store stones"))
+    simulate.add_argument("--count", type=int, default=6, help="stones to generate, scan and digitize (default 6)")
+    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    simulate.add_argument("--config", help="TOML file overriding digitization settings")
+    simulate.set_defaults(func=cmd_inventory_simulate)
     imp = with_db(inventory.add_parser("import", help="import a folder of meshes (OBJ, PLY, STL, ...) as stones"))
     imp.add_argument("folder")
     imp.add_argument("--units", help="units of the meshes (inferred with a warning when omitted)")

@@ -28,7 +28,7 @@ from drystone.planning.approach import ApproachConfig, approach_directions
 from drystone.planning.executor import Executor, LocalExecutor
 from drystone.planning.physics_check import ConvexPartsCache, physics_world, register_and_check
 from drystone.planning.registration import RegistrationConfig, search_space, stone_samples
-from drystone.planning.rim import RimConfig, find_rim
+from drystone.planning.rim import Rim, RimConfig, find_rim
 from drystone.planning.scene import Scene
 from drystone.planning.seeding import SeedingConfig, seed_candidates
 from drystone.planning.subset import SubsetConfig, candidate_conflicts, candidate_fitness, select_subset
@@ -124,6 +124,16 @@ class PlanResult:
     """"milp" or "greedy" (SubsetResult.method); "" when no subset was solved."""
     subset_gap: float
     """SubsetResult.gap (0: proven optimal)."""
+    rim: Rim | None = None
+    """The rim this iteration seeded on (None when seeding was not reached)."""
+    candidate_seed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(K,) the seed of each physics-checked candidate (its registered pose in candidate_poses)."""
+    candidate_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    """(K, 4, 4) the registered poses of the physics-checked candidates."""
+    candidate_fitness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(K,) v_i of Eq. 10 of the placeable candidates; NaN for the others."""
+    candidate_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(K,) classifier probability of the survivors; NaN for the others."""
 
     def rejected(self, reason: str) -> np.ndarray:
         """Indices of the seeds rejected for ``reason`` (one of REJECTIONS)."""
@@ -169,10 +179,12 @@ def plan(
     rejection = np.full(count, REJECTIONS.index("not in top n_top"), dtype=np.int8)
     counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "chosen": 0}
 
+    candidates: dict[str, np.ndarray] = {}
+
     def result(placements: tuple[Placement, ...], reason: str, method: str = "", gap: float = 0.0) -> PlanResult:
         return PlanResult(placements=placements, ok=bool(placements), reason="" if placements else reason, timings_s=timings,
                           counts=counts, stone_ids=ids, seed_stone=seeds.stone_index, seed_poses=seeds.T_world_stone,
-                          rejection=rejection, subset_method=method, subset_gap=gap)
+                          rejection=rejection, subset_method=method, subset_gap=gap, rim=rim, **candidates)
 
     if not rim.ok:
         return result((), f"no rim: {rim.reason}")
@@ -192,6 +204,8 @@ def plan(
                                              REJECTIONS.index("physics"))
     survivors = np.flatnonzero(checked.survived)
     counts["survived"] = len(survivors)
+    candidates.update(candidate_seed=checked.seed_index, candidate_poses=checked.T_world_stone,
+                      candidate_fitness=np.full(len(checked), np.nan), candidate_probability=np.full(len(checked), np.nan))
     if len(survivors) == 0:
         return result((), "no registered candidate survived the physics check")
 
@@ -205,6 +219,7 @@ def plan(
         if probability.shape != (len(survivors),):
             raise InputError(f"the classifier must return ({len(survivors)},) probabilities, got {probability.shape}")
     placeable = probability >= config.min_probability
+    candidates["candidate_probability"][survivors] = probability
     rejection[checked.seed_index[survivors[~placeable]]] = REJECTIONS.index("classifier")
     counts["placeable"] = int(placeable.sum())
     timings["classification"] = time.perf_counter() - start
@@ -215,6 +230,7 @@ def plan(
     keep = survivors[placeable]
     fitness = candidate_fitness(checked.rmse_m[keep], probability[placeable], checked.contacts[keep],
                                 checked.T_world_stone[keep, 2, 3], config=config.subset)
+    candidates["candidate_fitness"][keep] = fitness
     conflicts = candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset)
     subset = select_subset(fitness, conflicts, config=config.subset)
     chosen = keep[subset.chosen]

@@ -49,6 +49,7 @@ the mesh with ``centre_mesh = "centre.obj"``) holding ``mesh_units``, ``mean_thi
 from __future__ import annotations
 
 import functools
+import json
 import math
 import os
 import tomllib
@@ -979,3 +980,37 @@ def example_design(name: str) -> WallDesign:
     text = resources.files("drystone.planning").joinpath("walls", f"{name}.toml").read_text()
     data = tomllib.loads(text)
     return _design_from_dict(data, name=name, where=f"example wall {name!r}")
+
+
+def parse_wall_design(text: str, *, name: str = "wall") -> WallDesign:
+    """The parametric design in TOML ``text`` (as `load_wall_design` reads from a file)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"wall design {name!r} is not valid TOML: {error}") from None
+    return _design_from_dict(data, name=str(data.get("name", name)), where=f"wall design {name!r}")
+
+
+def wall_design_toml(design: WallDesign) -> str:
+    """``design`` as TOML text in metres, which `parse_wall_design` reads back to an equal design."""
+    def number(value: float) -> str:
+        return repr(float(value))
+
+    def pairs(values) -> str:
+        return "[" + ", ".join(f"[{number(a)}, {number(b)}]" for a, b in values) + "]"
+
+    height = number(design.height_m) if isinstance(design.height_m, (int, float)) else pairs(design.height_m)
+    lines = [
+        f"name = {json.dumps(design.name)}",
+        'units = "m"',
+        f"path_xy = {pairs(design.path_xy_m)}",
+        f"spline = {'true' if design.spline else 'false'}",
+        f"height = {height}",
+        f"mean_thickness = {number(design.mean_thickness_m)}",
+        f"rake_deg = [{number(design.rake_deg[0])}, {number(design.rake_deg[1])}]",
+        f"free_faces = [{', '.join('true' if f else 'false' for f in design.free_faces)}]",
+        f"foundation_z = {number(design.foundation_z_m)}",
+        f"segment_length = {number(design.segment_length_m)}",
+        f"layer_height = {number(design.layer_height_m)}",
+    ]
+    return "\n".join(lines) + "\n"

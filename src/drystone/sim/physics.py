@@ -3,7 +3,8 @@
 The engine is MuJoCo (ARCHITECTURE.md: ``mujoco==4.0.1``), behind an interface small enough for
 another engine (the paper's Bullet) to sit behind it: `PhysicsBackend` is three methods, `drop`,
 `settle` and `close`; `PhysicsWorld` is the MuJoCo backend and `FakePhysicsWorld` the in-memory
-fake for tests of callers.
+fake for tests of callers. `PhysicsWorld.push` (stability probing: a force ramp on one body of a
+settled group) is MuJoCo-only, outside that interface.
 
 Inputs are plain arrays, not planner records (``sim`` must not import ``planning``):
 
@@ -274,6 +275,42 @@ class SettleResult:
     """One of "rested", "time_limit", "unstable"."""
 
 
+PUSH_KINDS = ("slip", "rock", "stable", "unstable")
+"""How a pushed body answered: it slid (its least-moved point passed the slip threshold), it
+rocked (it turned past the rock threshold while no point slid that far), it held the full force,
+or the solver diverged."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PushResult:
+    """Outcome of pushing one body of a group with a force ramp (`PhysicsWorld.push`)."""
+
+    kind: str
+    """One of PUSH_KINDS."""
+    force_N: float
+    """Applied force when the motion began (its speed, which grows as the square of the time since
+    then under the ramp, extrapolated back to zero; at most the force of the last check at which
+    it was slow by the config's rest speeds); NaN unless it slipped or rocked. Within ~3 % of the
+    closed-form slide and tipping forces of a block on a block with the default ramp."""
+    detected_force_N: float
+    """Applied force when a threshold was passed (an upper bound on the force that moved it); NaN
+    unless it slipped or rocked."""
+    max_force_N: float
+    """Largest force applied before the simulation stopped."""
+    slip_m: float
+    """At the stop, the displacement of the body's least-moved hull vertex (zero for a pure
+    rotation about a resting vertex or edge, the sliding distance for a slide)."""
+    rotation_deg: float
+    """At the stop, the angle of R_final @ R_start^T."""
+    simulated_s: float
+    """Simulated time until the stop."""
+
+    @property
+    def moved(self) -> bool:
+        """It slipped or rocked under a force up to the requested one."""
+        return self.kind in ("slip", "rock")
+
+
 @runtime_checkable
 class PhysicsBackend(Protocol):
     """What the planner and the construction loop need from a physics engine."""
@@ -372,6 +409,89 @@ class PhysicsWorld:
                             rotations_deg=rotation, rested=reason == "rested", simulated_s=steps * model.opt.timestep,
                             reason=reason)
 
+    def push(self, bodies: Sequence[RigidBody], index: int, force_world_N: Sequence[float], *,
+             point_body_m: Sequence[float] | None = None, ramp_s: float = 1.0, hold_s: float = 0.2,
+             slip_m: float = 0.005, rock_deg: float = 1.0) -> PushResult:
+        """Push ``bodies[index]`` with a force ramp while ``bodies`` (all dynamic, released at their
+        poses with zero velocity: a settled state) and the static world respond.
+
+        force_world_N: (3,) the full force, newtons, world frame; it grows linearly from zero over
+        ``ramp_s`` and is then held for ``hold_s``. point_body_m: (3,) where it acts, body frame
+        (default: the origin, the centre of mass). The run stops as soon as the body slips by
+        ``slip_m`` (the displacement of its least-moved hull vertex, so rocking about a resting
+        edge is not slip) or turns by ``rock_deg``. Bodies are compiled once per group of shapes
+        and reused, so pushing the same group in several directions costs one compile.
+        """
+        self._check_open()
+        bodies = tuple(bodies)
+        if not bodies:
+            raise InputError("bodies must hold at least one RigidBody")
+        for k, body in enumerate(bodies):
+            if not isinstance(body, RigidBody):
+                raise InputError(f"bodies[{k}] must be a RigidBody, got {type(body).__name__}")
+        if not (isinstance(index, (int, np.integer)) and 0 <= index < len(bodies)):
+            raise InputError(f"index must be an int in [0, {len(bodies)}), got {index!r}")
+        force = np.asarray(force_world_N, dtype=np.float64)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise InputError(f"force_world_N must be three finite numbers, got {force_world_N!r}")
+        point = np.zeros(3) if point_body_m is None else np.asarray(point_body_m, dtype=np.float64)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            raise InputError(f"point_body_m must be three finite numbers, got {point_body_m!r}")
+        for name, value in (("ramp_s", ramp_s), ("slip_m", slip_m), ("rock_deg", rock_deg)):
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be positive, got {value}")
+        if not (np.isfinite(hold_s) and hold_s >= 0):
+            raise InputError(f"hold_s must be >= 0, got {hold_s}")
+        mujoco = self._mujoco
+        cfg = self.config
+        model, data = self._group_model_for(bodies)
+        mujoco.mj_resetData(model, data)
+        starts = [body.T_world_body for body in bodies]
+        data.qpos[:] = _pose_to_qpos(mujoco, starts)
+        body_id = model.body(f"d{index}").id
+        vertices = np.vstack(bodies[index].convex_parts)  # body frame
+        T_start = bodies[index].T_world_body
+        start_vertices = vertices @ T_start[:3, :3].T + T_start[:3, 3]
+        magnitude = float(np.linalg.norm(force))
+        dt = model.opt.timestep
+        total = int(np.ceil((ramp_s + hold_s) / dt - 1e-9))
+        chunk = max(1, round(cfg.check_interval_s / dt))
+        bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        qvel = data.qvel.reshape(len(bodies), 6)
+        kind, detected, applied = "stable", float("nan"), 0.0
+        slip, rotation, steps = 0.0, 0.0, 0
+        R = T_start[:3, :3]
+        history = []  # (time_s, linear speed, angular speed) of the pushed body at each check
+        last_slow = 0  # index into history + 1 of the last check at which it was slow
+        while steps < total:
+            for _ in range(min(chunk, total - steps)):
+                scale = min(1.0, (steps + 1) * dt / ramp_s)
+                applied = scale * magnitude
+                data.xfrc_applied[body_id, :3] = scale * force
+                data.xfrc_applied[body_id, 3:] = np.cross(R @ point, scale * force)  # about the centre of mass
+                mujoco.mj_step(model, data)
+                steps += 1
+            if data.warning[bad_qacc].number > 0 or not np.all(np.isfinite(data.qpos)):
+                kind = "unstable"
+                break
+            T = _qpos_to_poses(mujoco, data.qpos[7 * index:7 * index + 7])[0]
+            R = T[:3, :3]
+            slip = float(np.min(np.linalg.norm(vertices @ R.T + T[:3, 3] - start_vertices, axis=1)))
+            rotation = float(np.degrees(rotation_angle(R @ T_start[:3, :3].T)))
+            speeds = (float(np.linalg.norm(qvel[index, :3])), float(np.linalg.norm(qvel[index, 3:])))
+            history.append((steps * dt, *speeds))
+            if slip >= slip_m or rotation >= rock_deg:
+                kind, detected = ("slip" if slip >= slip_m else "rock"), applied
+                break
+            if speeds[0] < cfg.rest_speed_m_s and speeds[1] < cfg.rest_angular_speed_rad_s:
+                last_slow = len(history)
+        onset = float("nan")
+        if kind in ("slip", "rock"):
+            onset_s = _motion_onset_s(np.array(history), last_slow, 1 if kind == "slip" else 2)
+            onset = magnitude * min(1.0, onset_s / ramp_s)
+        return PushResult(kind=kind, force_N=onset, detected_force_N=detected,
+                          max_force_N=applied, slip_m=slip, rotation_deg=rotation, simulated_s=steps * dt)
+
     def close(self) -> None:
         """Drop every compiled model; further calls raise DrystoneError."""
         self._models.clear()
@@ -402,6 +522,23 @@ class PhysicsWorld:
         model = self._compile((body,))
         entry = (model, self._mujoco.MjData(model))
         self._models[body._shape_key] = entry
+        while len(self._models) > self.config.model_cache_size:
+            self._models.popitem(last=False)
+        return entry
+
+    def _group_model_for(self, bodies: Sequence[RigidBody]):
+        """The cached (model, data) with ``bodies``' shapes as the dynamic bodies, in order."""
+        digest = hashlib.blake2b(digest_size=16)
+        for body in bodies:
+            digest.update(body._shape_key.encode())
+        key = "group-" + digest.hexdigest()
+        entry = self._models.get(key)
+        if entry is not None:
+            self._models.move_to_end(key)
+            return entry
+        model = self._compile(bodies)
+        entry = (model, self._mujoco.MjData(model))
+        self._models[key] = entry
         while len(self._models) > self.config.model_cache_size:
             self._models.popitem(last=False)
         return entry
@@ -617,6 +754,25 @@ def _sample_top_surface(vertices: np.ndarray, faces: np.ndarray, cell_m: float) 
     return HeightField(heights_m=heights, origin_xy_m=tuple(lower), cell_m=cell_m)
 
 
+def _motion_onset_s(history: np.ndarray, last_slow: int, column: int) -> float:
+    """When a motion began, from (time_s, linear speed, angular speed) rows at each check.
+
+    Under a force growing linearly past the one that starts a slide or a topple, the excess force
+    grows as (t - t0), so the speed grows as (t - t0)^2: sqrt(speed) is linear in t. The line
+    through the checks after the last slow one (``column`` 1: linear speed for a slip, 2: angular
+    speed for a rock) meets zero at t0, clamped to [0, time of the last slow check]; with fewer
+    than two such checks t0 is the time of the last slow check.
+    """
+    slow_time = float(history[last_slow - 1, 0]) if last_slow > 0 else 0.0
+    moving = history[last_slow:]
+    if len(moving) >= 2:
+        t, root = moving[:, 0], np.sqrt(moving[:, column])
+        slope, intercept = np.polyfit(t, root, 1)
+        if slope > 0:
+            return float(np.clip(-intercept / slope, 0.0, slow_time))
+    return slow_time
+
+
 def _pose_to_pos_quat(mujoco, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(T[:3, :3]).ravel())
@@ -649,5 +805,5 @@ def _displacements(mujoco, qpos: np.ndarray, start_positions: np.ndarray, start_
     return translation, np.asarray(rotation, dtype=float)
 
 
-__all__ = ["DropResult", "FakePhysicsWorld", "GRAVITY_M_S2", "HeightField", "PhysicsBackend", "PhysicsConfig",
-           "PhysicsWorld", "REASONS", "RigidBody", "SettleResult", "simulate_drop"]
+__all__ = ["DropResult", "FakePhysicsWorld", "GRAVITY_M_S2", "HeightField", "PUSH_KINDS", "PhysicsBackend", "PhysicsConfig",
+           "PhysicsWorld", "PushResult", "REASONS", "RigidBody", "SettleResult", "simulate_drop"]

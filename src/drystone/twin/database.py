@@ -29,6 +29,7 @@ from sqlalchemy.pool import StaticPool
 
 from drystone.errors import InputError, StorageError
 from drystone.stones.record import STONE_SCHEMA_VERSION, Stone
+from drystone.twin.builds import BuildLog
 from drystone.twin.schema import (
     DATABASE_SCHEMA_VERSION,
     ID_LENGTH,
@@ -98,7 +99,7 @@ def _reason(exc: BaseException) -> str:
     return str(getattr(exc, "orig", None) or exc)
 
 
-class Inventory:
+class Inventory(BuildLog):
     """The stones of a site in a database, with the history of each one's status.
 
     url: a SQLAlchemy URL or a path of a SQLite file (see `database_url`); ``None`` is the default.
@@ -107,6 +108,7 @@ class Inventory:
 
     Stones are rows of ``stones`` (headline columns plus the whole record as a blob); each status
     change is a row of ``stone_status_history``. Stones are never deleted: `remove` retires one.
+    The construction runs built from them live in the same database (`drystone.twin.builds.BuildLog`).
     """
 
     def __init__(self, url: str | os.PathLike[str] | None = None, *, create: bool = True) -> None:

@@ -1,9 +1,9 @@
 """The tables of the digital twin's database: stones, their status history, and the schema version.
 
 Every model derives from `Base`, so one ``Base.metadata.create_all`` creates whatever tables a
-database lacks. Later tables (planned, placed and refined poses, events, timings) are new models
-on the same `Base` that point at ``stones.id`` by foreign key; they never change the columns
-below, so an older database gains them without a migration. A change to an existing table bumps
+database lacks. Later tables (builds: their planned, placed and refined poses, events, planner iterations) are new
+models on the same `Base` that point at ``stones.id`` by foreign key; they never change the columns
+of earlier tables, so an older database gains them without a migration. A change to an existing table bumps
 `DATABASE_SCHEMA_VERSION` and adds a migration in ``database.py``.
 
 Only portable column types are used (no SQLite-only SQL), so the same models serve SQLite and
@@ -166,8 +166,96 @@ class StoneStatusRow(Base):
     """Why, in words (free text)."""
 
 
+class BuildRow(Base):
+    """One construction run (`drystone.construction.loop`): the wall it builds and its settings."""
+
+    __tablename__ = "builds"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    """Increasing with time."""
+    name: Mapped[str] = mapped_column(String(256), default="")
+    """The wall design's name."""
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utc_now)
+    """When the run started (UTC)."""
+    status: Mapped[str] = mapped_column(String(32), default="running")
+    """"running" (also after a kill: resume it), "finished" or "stopped" (with the reason in ``reason``)."""
+    reason: Mapped[str] = mapped_column(Text, default="")
+    """Why it finished or stopped, in words."""
+    wall_design_toml: Mapped[str] = mapped_column(Text)
+    """The wall design, as the TOML text `drystone.planning.wall.parse_wall_design` reads."""
+    config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """The run's settings (`BuildConfig.to_dict`), so a resumed run continues with the same ones."""
+    ground: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """The ground mesh: ``{"vertices": [[x, y, z], ...], "faces": [[i, j, k], ...]}``."""
+    state: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """The loop's counters (iteration, site stones taken, timings so far)."""
+
+
+class PlacementRow(Base):
+    """One stone put into a build's wall, with every pose it had (`construction.records.PlacementRecord`)."""
+
+    __tablename__ = "placements"
+    __table_args__ = (Index("ix_placements_build_id_step", "build_id", "step", unique=True),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    build_id: Mapped[int] = mapped_column(Integer, ForeignKey("builds.id"))
+    step: Mapped[int] = mapped_column(Integer)
+    """Order of placement in the wall, from 0."""
+    iteration: Mapped[int] = mapped_column(Integer)
+    """The planner iteration that chose it."""
+    stone_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("stones.id"))
+    status: Mapped[str] = mapped_column(String(32))
+    """One of `drystone.twin.records.PLACEMENT_STATUSES`."""
+    poses: Mapped[dict[str, Any]] = mapped_column(JSON)
+    """``{"planned", "executed", "settled", "refined"}``: each a 4x4 nested list, or null."""
+    fitness: Mapped[float | None] = mapped_column(Double, nullable=True)
+    """v_i of Eq. 10 (null when unknown)."""
+    n_place: Mapped[list[float | None]] = mapped_column(JSON)
+    """The approach direction (nulls when none)."""
+    note: Mapped[str] = mapped_column(Text, default="")
+    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utc_now)
+
+
+class BuildEventRow(Base):
+    """One entry of a build's event log (`construction.records.EventRecord`)."""
+
+    __tablename__ = "build_events"
+    __table_args__ = (Index("ix_build_events_build_id_id", "build_id", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    build_id: Mapped[int] = mapped_column(Integer, ForeignKey("builds.id"))
+    step: Mapped[int] = mapped_column(Integer)
+    kind: Mapped[str] = mapped_column(String(32))
+    stone_id: Mapped[str] = mapped_column(String(ID_LENGTH), default="")
+    detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utc_now)
+
+
+class PlanIterationRow(Base):
+    """One planner iteration of a build: its timings, counts, candidates and rim (for the viewer)."""
+
+    __tablename__ = "plan_iterations"
+    __table_args__ = (Index("ix_plan_iterations_build_id_iteration", "build_id", "iteration", unique=True),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    build_id: Mapped[int] = mapped_column(Integer, ForeignKey("builds.id"))
+    iteration: Mapped[int] = mapped_column(Integer)
+    step: Mapped[int] = mapped_column(Integer)
+    """Placements made before it."""
+    timings_s: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    counts: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    reason: Mapped[str] = mapped_column(Text, default="")
+    """Why it found nothing ("" when it found placements)."""
+    data: Mapped[bytes] = mapped_column(_Blob, deferred=True)
+    """An ``.npz`` of the physics-checked candidates and the rim (`Inventory.iterations`)."""
+
+
 __all__ = [
     "Base",
+    "BuildEventRow",
+    "BuildRow",
+    "PlacementRow",
+    "PlanIterationRow",
     "DATABASE_SCHEMA_VERSION",
     "ID_LENGTH",
     "MetaRow",

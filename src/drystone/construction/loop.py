@@ -1,0 +1,476 @@
+"""The closed construction loop in simulation: inventory, plan, place, settle, refine, repeat.
+
+Paper, "Robotic stone wall assembly" and "Refinement" (Fig. 2): stones are picked, scanned in hand
+and stored until the inventory holds 20 to 40; the planner finds a compatible subset of stable,
+well-aligned placements; each is executed, the stone settles, both LiDAR sensors map its
+surroundings and its pose is refined by ICP (points of the ground and of previously refined
+stones removed first) and updated in the twin; this repeats after all chosen stones are placed or
+when the planner finds nothing with the inventory it has, which is then topped up.
+
+Two worlds run side by side. The **twin** (what the planner sees) holds every stone at its
+refined pose. The **simulation** (the truth a real site would not give) holds every stone at
+the pose physics settled it in: execution error (`drystone.sim.execution`) and settling make the
+two differ, and the refinement brings the twin back close to the truth. A supervisor (the
+paper's: "6 and about 25 such events") watches the truth: a released stone that moves more than
+``fell_distance_m`` or turns more than ``settled_badly_deg`` while settling is taken out again,
+as is a stone already in the wall that is knocked that far; stones knocked less far but more than
+``disturbed_m`` are mapped and refined again.
+
+Resumable: every step is one transaction in the twin (`drystone.twin.builds.BuildLog.commit_step`):
+a planner iteration with its chosen placements; a placement with the new truth and twin poses of
+every stone in the wall, its events and the stones' status changes; a stone stored in the
+inventory. Random numbers come from (seed, step) alone, so a killed run that is resumed continues
+from its last committed step as if it had never stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drystone.twin.records import EventRecord, PlacementRecord
+from drystone.construction.refinement import RefinementConfig, ground_height, refine_pose
+from drystone.construction.site import SITE_BATCH, StoredStone, site_batch, site_ground_extent, store_stones
+from drystone.errors import InputError
+from drystone.geometry.transforms import pose_error, rotation_angle, transform_points
+from drystone.planning.executor import LocalExecutor
+from drystone.planning.physics_check import ConvexPartsCache
+from drystone.planning.planner import REJECTIONS, PlannerConfig, PlanResult, plan
+from drystone.planning.scene import PlacedStone, Scene
+from drystone.planning.seeding import SeedingConfig
+from drystone.planning.wall import WallDesign, parse_wall_design, wall_design_toml, wall_from_design
+from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
+from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
+from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
+from drystone.sim.stones import StoneGeneratorConfig
+from drystone.stones.record import Stone
+from drystone.twin.database import Inventory
+
+Progress = Callable[[str, dict[str, Any]], None]
+"""progress(what, figures): what in ("inventory", "planning", "planned", "placed", "finished")."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildConfig:
+    """Settings of a build; every field is stored with the build so that a resumed run uses the same."""
+
+    site_stones: int = 60
+    """Generated stones lying on the site (the supply); the build stops when they run out."""
+    stone_size_range_m: tuple[float, float] = (0.4, 1.0)
+    """Range of the stones' intermediate axis."""
+    inventory_min: int = 20
+    """Before each planner iteration the inventory is topped up to this many stones (paper: 20 to 40)."""
+    inventory_max: int = 40
+    """When the planner finds nothing, the inventory is topped up to this many and it plans again."""
+    seed: int = 0
+    planner_seeds: int = 20_000
+    """n of the seeding step (paper ~2x10^4)."""
+    planner_top: int = 5_000
+    """n_top sent to the physics check (paper ~5x10^3)."""
+    planner_passes: int = 2
+    execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
+    simulated_scan: bool = True
+    """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""
+    fell_distance_m: float = 0.3
+    """A stone that moves this far while the wall settles has fallen: it is taken out."""
+    settled_badly_deg: float = 30.0
+    """A released stone that turns this far while settling settled badly: it is taken out."""
+    disturbed_m: float = 0.03
+    """A wall stone knocked this far (less than fell_distance_m) is mapped and refined again."""
+    max_attempts_per_stone: int = 2
+    """A stone taken out this many times is retired (status "removed")."""
+    max_iterations: int = 200
+    settle_time_s: float = 3.0
+    """Simulated seconds the wall may take to come to rest after each placement."""
+    settle_reach_m: float = 0.5
+    """Wall stones within this gap of the new stone's bounding sphere move with it while it settles; the
+    rest of the wall is held still (it was at rest before, and soft contacts would make it creep)."""
+
+    def __post_init__(self) -> None:
+        if self.site_stones < 1 or not 1 <= self.inventory_min <= self.inventory_max:
+            raise InputError(f"site_stones must be >= 1 and 1 <= inventory_min <= inventory_max, got {self.site_stones}, "
+                             f"{self.inventory_min}, {self.inventory_max}")
+        low, high = self.stone_size_range_m
+        if not 0 < low <= high:
+            raise InputError(f"stone_size_range_m must be 0 < low <= high, got {self.stone_size_range_m}")
+        if self.planner_passes not in (1, 2) or self.planner_seeds < 1 or self.planner_top < 1:
+            raise InputError("planner_passes must be 1 or 2, planner_seeds and planner_top >= 1")
+        if self.max_attempts_per_stone < 1 or self.max_iterations < 1:
+            raise InputError("max_attempts_per_stone and max_iterations must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        data["execution"] = self.execution.to_dict()
+        data["stone_size_range_m"] = list(self.stone_size_range_m)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "BuildConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown build settings {unknown}; known: {sorted(known)}")
+        values = dict(data)
+        if "execution" in values and isinstance(values["execution"], dict):
+            values["execution"] = ExecutionErrorConfig(**values["execution"])
+        if "stone_size_range_m" in values:
+            values["stone_size_range_m"] = tuple(values["stone_size_range_m"])
+        return cls(**values)
+
+    def planner(self) -> PlannerConfig:
+        return PlannerConfig(seeding=SeedingConfig(max_seeds=self.planner_seeds), top=self.planner_top,
+                             passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildOutcome:
+    """How a build run ended."""
+
+    build_id: int
+    status: str
+    """"finished", "stopped" or "running" (max_iterations of this run reached)."""
+    reason: str
+    placed: int
+    """Stones in the wall at the end."""
+    iterations: int
+    compute_s: float
+    """Wall-clock seconds of this run."""
+
+
+def build_wall(
+    design: WallDesign,
+    *,
+    database: Inventory,
+    config: BuildConfig = BuildConfig(),
+    parts: ConvexPartsCache | None = None,
+    workers: int | None = None,
+    progress: Progress | None = None,
+) -> BuildOutcome:
+    """Start a build of ``design`` in ``database`` and run it to the end (module docstring)."""
+    wall = wall_from_design(design)
+    lower, upper = site_ground_extent(wall, config.site_stones)
+    ground = Scene.flat_ground(lower, upper, cell_m=0.5)
+    build_id = database.start_build(name=design.name, wall_design_toml=wall_design_toml(design), config=config.to_dict(),
+                                    ground_vertices=ground.ground_vertices, ground_faces=ground.ground_faces)
+    return _Loop(database, build_id, parts=parts, workers=workers, progress=progress).run()
+
+
+def resume_build(
+    database: Inventory,
+    build_id: int | None = None,
+    *,
+    parts: ConvexPartsCache | None = None,
+    workers: int | None = None,
+    progress: Progress | None = None,
+) -> BuildOutcome:
+    """Continue a build that was interrupted (default: the latest one still "running")."""
+    if build_id is None:
+        running = [b for b in database.builds() if b["status"] == "running"]
+        if not running:
+            raise InputError(f"no build is running in {database.url}: nothing to resume")
+        build_id = int(running[-1]["id"])
+    build = database.build(build_id)
+    if build["status"] != "running":
+        raise InputError(f"build {build_id} is {build['status']} ({build['reason']}): nothing to resume")
+    loop = _Loop(database, build_id, parts=parts, workers=workers, progress=progress)
+    loop.commit(events=[EventRecord(step=loop.step, kind="resume", detail={"placements": loop.step})])
+    return loop.run()
+
+
+class _Loop:
+    """The state of one build between steps, rebuilt from the twin on every start."""
+
+    def __init__(self, database: Inventory, build_id: int, *, parts: ConvexPartsCache | None, workers: int | None,
+                 progress: Progress | None) -> None:
+        self.database = database
+        self.build_id = build_id
+        build = database.build(build_id)
+        self.config = BuildConfig.from_dict(build["config"])
+        self.design = parse_wall_design(build["wall_design_toml"], name=build["name"])
+        self.wall = wall_from_design(self.design)
+        self.ground_mesh = (np.asarray(build["ground"]["vertices"], dtype=float), np.asarray(build["ground"]["faces"]))
+        self.ground = HeightField.from_mesh(*self.ground_mesh)
+        self.parts = parts if parts is not None else ConvexPartsCache()
+        self.workers = workers
+        self.executor = LocalExecutor(workers)
+        self.progress = progress
+        self.state = dict(build["state"])
+        self.state.setdefault("iteration", 0)
+        self.state.setdefault("attempts", {})
+        self.state.setdefault("compute_s", 0.0)
+        prefix = self.id_prefix
+        self.stones: dict[str, Stone] = {s.id: s for s in database.get_all() if s.id.startswith(prefix)}
+        self.records: dict[int, PlacementRecord] = {r.step: r for r in database.placements(build_id)}
+        self.planner_config = self.config.planner()
+        self.lidar = SiteLidarConfig()
+        self.refinement = RefinementConfig()
+        self.started = time.perf_counter()
+
+    # --- the twin ---------------------------------------------------------------------------
+    @property
+    def id_prefix(self) -> str:
+        return f"b{self.build_id}-"
+
+    @property
+    def step(self) -> int:
+        return len(self.records)
+
+    def in_wall(self) -> list[PlacementRecord]:
+        return [r for _, r in sorted(self.records.items()) if r.status in ("placed", "refined")]
+
+    def inventory(self) -> list[Stone]:
+        waiting = {row["id"] for row in self.database.list(status="in_inventory")}
+        planned = {r.stone_id for r in self.records.values() if r.status == "planned"}
+        return [s for s in self.stones.values() if s.id in waiting and s.id not in planned]
+
+    def commit(self, **changes) -> None:
+        self.state["compute_s"] = float(self.state["compute_s"]) + time.perf_counter() - self.started
+        self.started = time.perf_counter()
+        self.database.commit_step(self.build_id, state=self.state, **changes)
+
+    def report(self, what: str, **figures) -> None:
+        if self.progress is not None:
+            self.progress(what, figures)
+
+    # --- the run ----------------------------------------------------------------------------
+    def run(self) -> BuildOutcome:
+        iterations_this_run = 0
+        topped_up_to_max = False
+        while True:
+            for record in [r for _, r in sorted(self.records.items()) if r.status == "planned"]:
+                self.execute(record)
+            if iterations_this_run >= self.config.max_iterations:
+                return self.outcome("running", f"max_iterations ({self.config.max_iterations}) reached in this run")
+            inventory = self.inventory()
+            if len(inventory) < self.config.inventory_min:
+                self.top_up(self.config.inventory_min - len(inventory))
+                inventory = self.inventory()
+            if not inventory:
+                return self.finish("stopped", "the site has no stones left and the inventory is empty")
+            result = self.plan(inventory)
+            iterations_this_run += 1
+            if result.ok:
+                topped_up_to_max = False
+                continue
+            if result.reason.startswith("no rim: the wall is complete"):
+                return self.finish("finished", "the wall is complete: the structure reaches the top of the design")
+            if not topped_up_to_max and len(inventory) < self.config.inventory_max and self.site_left() > 0:
+                self.top_up(self.config.inventory_max - len(inventory))
+                topped_up_to_max = True
+                continue
+            return self.finish("stopped", f"no placement found with {len(inventory)} stones in the inventory: {result.reason}")
+
+    def outcome(self, status: str, reason: str) -> BuildOutcome:
+        return BuildOutcome(build_id=self.build_id, status=status, reason=reason, placed=len(self.in_wall()),
+                            iterations=int(self.state["iteration"]), compute_s=float(self.state["compute_s"]))
+
+    def finish(self, status: str, reason: str) -> BuildOutcome:
+        self.commit(events=[EventRecord(step=self.step, kind="finished", detail={"status": status, "reason": reason})])
+        self.database.update_build(self.build_id, status=status, reason=reason)
+        self.report("finished", status=status, reason=reason, placed=len(self.in_wall()))
+        return self.outcome(status, reason)
+
+    # --- inventory --------------------------------------------------------------------------
+    def site_taken(self) -> int:
+        return len(self.stones)
+
+    def site_left(self) -> int:
+        return self.config.site_stones - self.site_taken()
+
+    def top_up(self, count: int) -> None:
+        """Pick, scan, digitize and store up to ``count`` more site stones, one transaction each."""
+        first = self.site_taken()
+        last = min(first + count, self.config.site_stones)
+        if last <= first:
+            return
+        generator = StoneGeneratorConfig(intermediate_axis_range_m=tuple(self.config.stone_size_range_m))
+        jobs = []
+        for batch in range(first // SITE_BATCH, (last - 1) // SITE_BATCH + 1):
+            stones = site_batch(batch, seed=self.config.seed, config=generator)
+            for offset, generated in enumerate(stones):
+                index = batch * SITE_BATCH + offset
+                if first <= index < last:
+                    jobs.append((index, f"{self.id_prefix}{index:03d}", generated))
+        self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
+
+        def stored(item: StoredStone) -> None:
+            stone = item.stone
+            stone = dataclasses.replace(stone, provenance={**stone.provenance, "build": self.build_id,
+                                                           "site_index": item.site_index,
+                                                           "finding": "true site segments (no perception yet)"})
+            self.database.add(stone, source="simulated in-hand scan" if self.config.simulated_scan else "generated")
+            self.stones[stone.id] = stone
+            self.commit(events=[EventRecord(step=self.step, kind="inventory", stone_id=stone.id, detail={
+                "site_index": item.site_index, "T_site": item.T_site.tolist(), "T_stored_settled": item.T_stored_settled.tolist(),
+                "T_stored_refined": item.T_stored_refined.tolist(), "digitization": item.digitization})])
+            self.report("inventory", stored=stone.id, inventory=len(self.inventory()))
+
+        store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
+                     lidar=self.lidar, refinement=self.refinement, workers=self.workers,
+                     simulated_scan=self.config.simulated_scan, on_stored=stored)
+
+    # --- planning ---------------------------------------------------------------------------
+    def twin_scene(self) -> Scene:
+        placed = tuple(PlacedStone(stone=self.stones[r.stone_id], T_world_stone=r.T_believed) for r in self.in_wall())
+        return Scene(ground_vertices=self.ground_mesh[0], ground_faces=self.ground_mesh[1], placed=placed)
+
+    def plan(self, inventory: list[Stone]) -> PlanResult:
+        iteration = int(self.state["iteration"])
+        self.report("planning", iteration=iteration, inventory=len(inventory), placed=len(self.in_wall()))
+
+        def stage(name: str, done: int, total: int) -> None:
+            self.report("planning", iteration=iteration, stage=name, done=done, total=total)
+
+        result = plan(self.twin_scene(), self.wall, inventory, config=self.planner_config, parts=self.parts,
+                      executor=self.executor, progress=stage)
+        step = self.step
+        records = [PlacementRecord(step=step + k, iteration=iteration, stone_id=p.stone_id, status="planned",
+                                   T_planned=p.T_world_stone, fitness=p.fitness, n_place=p.n_place)
+                   for k, p in enumerate(result.placements)]
+        self.state["iteration"] = iteration + 1
+        self.commit(placements=records, iteration={
+            "iteration": iteration, "step": step, "timings_s": result.timings_s, "counts": result.counts,
+            "reason": result.reason, "arrays": _iteration_arrays(result)},
+            events=[EventRecord(step=step, kind="iteration", detail={
+                "iteration": iteration, "placements": len(records), "reason": result.reason,
+                "timings_s": result.timings_s, "counts": result.counts, "subset_method": result.subset_method,
+                "subset_gap": result.subset_gap})])
+        for record in records:
+            self.records[record.step] = record
+        self.report("planned", iteration=iteration, placements=len(records), reason=result.reason,
+                    seconds=sum(result.timings_s.values()))
+        return result
+
+    # --- execution --------------------------------------------------------------------------
+    def body(self, stone: Stone, T: np.ndarray) -> RigidBody:
+        return RigidBody.from_stone(stone, T, convex_parts=self.parts(stone))
+
+    def execute(self, record: PlacementRecord) -> None:
+        """Place one planned stone: release with error, settle the wall, map, refine, supervise, commit."""
+        config = self.config
+        rng = np.random.default_rng([config.seed, record.step, 3])
+        stone = self.stones[record.stone_id]
+        wall_records = self.in_wall()
+        T_error = perturbed_pose(record.T_planned, rng=rng, config=config.execution)
+        obstacles = [(self.stones[r.stone_id].distance_field, r.T_settled) for r in wall_records]
+        T_release, _ = back_off(stone.low_vertices, T_error, record.n_place, obstacles,
+                                lambda xy: ground_height(self.ground, xy), config=config.execution)
+        # The stones near the new one move with it; the rest of the wall is held (it was at rest).
+        reach = float(np.linalg.norm(stone.low_vertices, axis=1).max()) + config.settle_reach_m
+        near = [r for r in wall_records if np.linalg.norm(r.T_settled[:3, 3] - T_release[:3, 3])
+                <= reach + float(np.linalg.norm(self.stones[r.stone_id].low_vertices, axis=1).max())]
+        near_steps = {r.step for r in near}
+        far = [r for r in wall_records if r.step not in near_steps]
+        physics = PhysicsConfig(max_time_s=config.settle_time_s)
+        with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
+                          config=physics) as world:
+            settled = world.settle([self.body(self.stones[r.stone_id], r.T_settled) for r in near] + [self.body(stone, T_release)])
+        truth = {r.step: r.T_settled for r in far}
+        truth.update({r.step: T for r, T in zip(near, settled.T_world_body_final[:-1])})
+        T_new = settled.T_world_body_final[-1]
+
+        events: list[EventRecord] = []
+        statuses: list[tuple[str, str, str]] = []
+        changed: dict[int, PlacementRecord] = {}
+        new_moved = float(np.linalg.norm(T_new[:3, 3] - T_release[:3, 3]))
+        new_turned = float(np.rad2deg(rotation_angle(T_new[:3, :3] @ T_release[:3, :3].T)))
+        new = dataclasses.replace(record, T_executed=T_release, T_settled=T_new, status="placed")
+        removed_steps = []
+        if new_moved > config.fell_distance_m or new_turned > config.settled_badly_deg:
+            kind = "fell" if new_moved > config.fell_distance_m else "settled badly"
+            events.append(EventRecord(step=record.step, kind=kind, stone_id=stone.id,
+                                      detail={"moved_m": new_moved, "turned_deg": new_turned}))
+            removed_steps.append(record.step)
+        disturbed = []
+        for r in wall_records:
+            moved = float(np.linalg.norm(truth[r.step][:3, 3] - r.T_settled[:3, 3]))
+            if moved > config.fell_distance_m:
+                events.append(EventRecord(step=record.step, kind="fell", stone_id=r.stone_id,
+                                          detail={"moved_m": moved, "knocked_by": stone.id}))
+                removed_steps.append(r.step)
+            elif moved > config.disturbed_m:
+                disturbed.append(r.step)
+            changed[r.step] = dataclasses.replace(r, T_settled=truth[r.step])
+        changed[record.step] = new
+        for step in removed_steps:
+            gone = changed[step]
+            attempts = self.state["attempts"]
+            attempts[gone.stone_id] = int(attempts.get(gone.stone_id, 0)) + 1
+            retire = attempts[gone.stone_id] >= config.max_attempts_per_stone
+            changed[step] = dataclasses.replace(gone, status="removed", note="taken out by the supervisor")
+            events.append(EventRecord(step=record.step, kind="removed", stone_id=gone.stone_id,
+                                      detail={"retired": retire, "attempts": attempts[gone.stone_id]}))
+            if step != record.step or retire:
+                statuses.append((gone.stone_id, "removed" if retire else "in_inventory",
+                                 f"taken out of build {self.build_id} at step {record.step}"))
+        if record.step not in removed_steps:
+            statuses.append((stone.id, "placed", f"build {self.build_id}, step {record.step}"))
+        elif not any(s[0] == stone.id for s in statuses):
+            pass  # back in the inventory: its status never left "in_inventory"
+
+        # Map and refine: the new stone, then any disturbed ones, each against the others' twin poses.
+        in_wall_after = {step: r for step, r in changed.items() if r.status in ("placed", "refined")}
+        truth_meshes = [self.ground_mesh] + [(transform_points(r.T_settled, self.stones[r.stone_id].vertices),
+                                              self.stones[r.stone_id].faces) for r in in_wall_after.values()]
+        to_refine = ([record.step] if record.step in in_wall_after else []) + [s for s in disturbed if s in in_wall_after]
+        refinement_detail = {}
+        for step in to_refine:
+            target = in_wall_after[step]
+            target_stone = self.stones[target.stone_id]
+            centre = target.T_settled[:3, 3]
+            across = self.wall.centre_vertex_normals()[np.argmin(np.linalg.norm(self.wall.centre_vertices - centre, axis=1))]
+            sensors = sensor_positions(centre, across=across, config=self.lidar)
+            radius = float(np.linalg.norm(target_stone.low_vertices, axis=1).max())
+            scan = scan_region(truth_meshes, sensors, centre, radius + 0.3, rng=rng, config=self.lidar)
+            known = [PlacedStone(stone=self.stones[r.stone_id], T_world_stone=r.T_believed)
+                     for s, r in in_wall_after.items() if s != step]
+            approximate = target.T_executed if step == record.step else target.T_believed
+            refined = refine_pose(target_stone, approximate, scan.points, ground=self.ground, known=known, rng=rng,
+                                  config=self.refinement)
+            error = pose_error(refined.T_world_stone, target.T_settled)
+            updated = dataclasses.replace(target, T_refined=refined.T_world_stone, status="refined")
+            changed[step] = updated
+            in_wall_after[step] = updated
+            refinement_detail[target.stone_id] = {"ok": refined.ok, "reason": refined.reason,
+                                                  "points": refined.points_used, "rmse_m": refined.rmse_m,
+                                                  "error": [error[0], error[1]]}
+        planned_vs_settled = pose_error(record.T_planned, T_new)
+        events.insert(0, EventRecord(step=record.step, kind="placement", stone_id=stone.id, detail={
+            "planned_vs_settled": list(planned_vs_settled), "released_moved_m": new_moved, "released_turned_deg": new_turned,
+            "settle": {"rested": settled.rested, "simulated_s": settled.simulated_s, "reason": settled.reason},
+            "refinement": refinement_detail, "disturbed": [changed[s].stone_id for s in disturbed]}))
+        self.commit(placements=list(changed.values()), events=events, statuses=statuses)
+        self.records.update(changed)
+        top = max((float(transform_points(r.T_believed, self.stones[r.stone_id].low_vertices)[:, 2].max())
+                   for r in self.in_wall()), default=0.0)
+        self.report("placed", step=record.step, stone=stone.id, removed=len(removed_steps), placed=len(self.in_wall()),
+                    top_m=top, design_height_m=self.design.max_height_m, error_m=planned_vs_settled[0])
+
+
+def _iteration_arrays(result: PlanResult) -> dict[str, np.ndarray]:
+    """What the twin keeps of a planner iteration for the viewer (`Inventory.iterations`)."""
+    arrays: dict[str, np.ndarray] = {}
+    seeds = result.candidate_seed
+    if len(seeds):
+        stone_ids = np.array(result.stone_ids)[result.seed_stone[seeds]]
+        n_place = np.full((len(seeds), 3), np.nan)
+        chosen_by_seed = {}
+        chosen = np.flatnonzero(result.rejection[seeds] == 0)
+        for placement in result.placements:
+            chosen_by_seed[placement.stone_id, tuple(np.round(placement.T_world_stone[:3, 3], 6))] = placement.n_place
+        for k in chosen:
+            key = (stone_ids[k], tuple(np.round(result.candidate_poses[k, :3, 3], 6)))
+            if key in chosen_by_seed:
+                n_place[k] = chosen_by_seed[key]
+        arrays.update(candidate_stone_id=stone_ids.astype(str), candidate_T_world_stone=result.candidate_poses,
+                      candidate_rejection=np.array(REJECTIONS)[result.rejection[seeds]].astype(str),
+                      candidate_fitness=result.candidate_fitness, candidate_probability=result.candidate_probability,
+                      candidate_n_place=n_place)
+    if result.rim is not None and result.rim.ok:
+        arrays.update(rim_points=result.rim.points, rim_seed=result.rim.is_seed, rim_key=result.rim.is_key)
+    return arrays

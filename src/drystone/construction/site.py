@@ -1,0 +1,171 @@
+"""The simulated site: generated stones lying on the ground, picked, scanned in hand and stored.
+
+Paper, "Robotic stone wall assembly": stones are picked, laser-scanned in the gripper and returned
+to the ground for storage, with their pose refined by the LiDAR map upon release, until the
+inventory holds 20 to 40 stones.
+
+What is simulated and what stands in (named so in every stone's provenance and in the report):
+- **Finding stones**: the site's true stone segments are used (no perception yet).
+- **Picking**: the simple stand-in grasp of `drystone.sim.inhand_scan` (no grasp planner yet).
+- **Physics of a stone alone on flat ground** uses its convex hull: on a plane a stone rests on
+  hull points only, so the rest pose is the same.
+- **The physical stone** from digitization on is its digitized mesh: the simulated world and the
+  twin share the stone's shape, and differ in its pose (execution error, settling, refinement).
+
+Site stones come in batches of generated stones (`site_batch`), each batch from its own seed, so a
+resumed build regenerates exactly the stones it had.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from drystone.construction.inventory import _digitize_generated, _digitize_mesh
+from drystone.construction.refinement import RefinementConfig, refine_pose
+from drystone.geometry.transforms import make_transform, pose_error, rotation_about_axis, transform_points
+from drystone.planning.wall import WallTarget
+from drystone.sim.inhand_scan import InHandScanConfig
+from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
+from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
+from drystone.sim.stones import GeneratedStone, StoneGeneratorConfig, generate_stones
+from drystone.stones.digitize import DigitizeConfig
+from drystone.stones.record import Stone
+
+SITE_BATCH = 10
+"""Stones generated per site batch."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StoredStone:
+    """A digitized stone set down in the stock area."""
+
+    stone: Stone
+    site_index: int
+    T_site: np.ndarray
+    """Where it lay on the site before it was picked (simulation truth)."""
+    T_stored_settled: np.ndarray
+    """Where it came to rest in the stock area (simulation truth)."""
+    T_stored_refined: np.ndarray
+    """Its pose refined from the LiDAR map (what the twin believes)."""
+    digitization: dict
+    """Errors of the digitized stone against its generated truth (`DigitizationError`)."""
+
+
+def site_batch(batch: int, *, seed: int, config: StoneGeneratorConfig) -> list[GeneratedStone]:
+    """The ``batch``-th batch of SITE_BATCH site stones of a build with ``seed``."""
+    return generate_stones(SITE_BATCH, seed=int(np.random.SeedSequence([seed, batch]).generate_state(1)[0]), config=config)
+
+
+def stock_slot(index: int, wall: WallTarget, *, spacing_m: float = 2.5, per_row: int = 8) -> np.ndarray:
+    """(x, y) of stock slot ``index``: rows behind the wall's side -1, ``spacing_m`` apart."""
+    lower, upper = wall.volume_vertices.min(axis=0), wall.volume_vertices.max(axis=0)
+    row, column = divmod(int(index), per_row)
+    return np.array([lower[0] + column * spacing_m, lower[1] - 3.0 - row * spacing_m])
+
+
+def site_ground_extent(wall: WallTarget, stock_slots: int, *, spacing_m: float = 2.5, per_row: int = 8,
+                       margin_m: float = 4.0) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(lower_xy, upper_xy) of a flat ground holding the wall and ``stock_slots`` stock slots."""
+    lower, upper = wall.volume_vertices.min(axis=0), wall.volume_vertices.max(axis=0)
+    rows = -(-max(stock_slots, 1) // per_row)
+    x_high = max(upper[0], lower[0] + (per_row - 1) * spacing_m)
+    y_low = lower[1] - 3.0 - (rows - 1) * spacing_m
+    return (float(lower[0] - margin_m), float(y_low - margin_m)), (float(x_high + margin_m), float(upper[1] + margin_m))
+
+
+def _digitize_scanned(job) -> tuple[Stone, object]:
+    result, truth = _digitize_generated(job)
+    return result.stone, truth
+
+
+def _digitize_perfectly(job) -> tuple[Stone, None]:
+    return _digitize_mesh(job), None
+
+
+def _hull_body(name: str, vertices: np.ndarray, mass_kg: float, inertia: np.ndarray, T: np.ndarray) -> RigidBody:
+    hull = trimesh.convex.convex_hull(vertices)
+    return RigidBody(name=name, convex_parts=(np.asarray(hull.vertices),), mass_kg=mass_kg, inertia_kg_m2=inertia,
+                     T_world_body=T)
+
+
+def _resting_start(vertices: np.ndarray, xy: np.ndarray, yaw: float, ground_z: float) -> np.ndarray:
+    R = rotation_about_axis(np.array([0.0, 0.0, 1.0]), yaw)
+    lowest = float((vertices @ R.T)[:, 2].min())
+    return make_transform(R, [xy[0], xy[1], ground_z - lowest + 0.02])
+
+
+def store_stones(
+    generated: Sequence[tuple[int, str, GeneratedStone]],
+    *,
+    wall: WallTarget,
+    ground: HeightField,
+    ground_mesh: tuple[np.ndarray, np.ndarray],
+    seed: int,
+    scan: InHandScanConfig = InHandScanConfig(),
+    digitize: DigitizeConfig = DigitizeConfig(),
+    lidar: SiteLidarConfig = SiteLidarConfig(),
+    refinement: RefinementConfig = RefinementConfig(),
+    physics: PhysicsConfig = PhysicsConfig(),
+    workers: int | None = None,
+    simulated_scan: bool = True,
+    on_stored: Callable[[StoredStone], None] | None = None,
+) -> list[StoredStone]:
+    """Pick, scan, digitize and store each ``(site_index, stone_id, generated)``; ``on_stored`` is
+    called as each is done (to commit it), in input order. Without ``simulated_scan`` each stone is
+    digitized from its true mesh (a perfect scan: faster, for tests)."""
+    if not generated:
+        return []
+    if simulated_scan:
+        jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize)
+                for index, stone_id, g in generated]
+        digitizer = _digitize_scanned
+    else:
+        jobs = [(stone_id, g, digitize) for _, stone_id, g in generated]
+        digitizer = _digitize_perfectly
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    world = PhysicsWorld(*ground_mesh, config=physics)
+    stored = []
+
+    def finish(index: int, generated_stone: GeneratedStone, stone: Stone, truth) -> None:
+        rng = np.random.default_rng([seed, index, 2])
+        site_xy = stock_slot(index, wall) + np.array([0.0, -1.2])
+        mesh = generated_stone.to_trimesh()
+        site_start = _resting_start(generated_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
+        T_site = world.drop(_hull_body(f"site-{index}", generated_stone.vertices, generated_stone.mass_kg,
+                                       np.asarray(mesh.moment_inertia, dtype=float), site_start)).T_world_body_final
+        release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
+                                 float(ground.heights_m.min()))
+        settled = world.drop(_hull_body(stone.id, stone.low_vertices, stone.mass.mass_kg, stone.mass.inertia_kg_m2,
+                                        release)).T_world_body_final
+        centre = settled[:3, 3]
+        sensors = sensor_positions(centre, across=np.array([0.0, -1.0, 0.0]), config=lidar)
+        scan_result = scan_region([ground_mesh, (transform_points(settled, stone.vertices), stone.faces)], sensors, centre,
+                                  float(np.linalg.norm(stone.low_vertices, axis=1).max()) + 0.3, rng=rng, config=lidar)
+        refined = refine_pose(stone, release, scan_result.points, ground=ground, rng=rng, config=refinement)
+        error = pose_error(refined.T_world_stone, settled)
+        digitization = {} if truth is None else {"volume_error": truth.volume_error, "chamfer_m": truth.chamfer_m,
+                                                  "centroid_error_m": truth.centroid_error_m}
+        item = StoredStone(stone=stone, site_index=index, T_site=T_site, T_stored_settled=settled,
+                           T_stored_refined=refined.T_world_stone,
+                           digitization={**digitization, "refinement_error": [error[0], error[1]], "refined": refined.ok})
+        stored.append(item)
+        if on_stored is not None:
+            on_stored(item)
+
+    try:
+        if workers <= 1:
+            for (index, _, g), (stone, truth) in zip(generated, map(digitizer, jobs)):
+                finish(index, g, stone, truth)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for (index, _, g), (stone, truth) in zip(generated, pool.map(digitizer, jobs)):
+                    finish(index, g, stone, truth)
+    finally:
+        world.close()
+    return stored

@@ -1,0 +1,101 @@
+"""The construction loop: it builds, and a run killed mid-iteration resumes with nothing lost or duplicated."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from drystone.construction.loop import BuildConfig, resume_build
+from drystone.twin.database import Inventory
+
+TINY = dict(site_stones=10, inventory_min=5, inventory_max=6, stone_size_range_m=(0.3, 0.5), planner_seeds=400,
+            planner_top=80, planner_passes=1, simulated_scan=False, max_iterations=2)
+
+CHILD = textwrap.dedent("""
+    import sys
+    from drystone.construction.loop import BuildConfig, build_wall
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.planning.wall import example_design
+    from drystone.twin.database import Inventory
+    config = BuildConfig(**{config!r})
+    with Inventory(sys.argv[1]) as database:
+        build_wall(example_design("demo"), database=database, config=config, parts=ConvexPartsCache(sys.argv[2]), workers=1)
+""")
+
+
+def _check_consistent(database: Inventory, build_id: int) -> None:
+    records = database.placements(build_id)
+    assert [r.step for r in records] == list(range(len(records)))
+    in_wall = [r.stone_id for r in records if r.status in ("placed", "refined")]
+    assert len(in_wall) == len(set(in_wall)), "a stone is in the wall twice"
+    statuses = {row["id"]: row["status"] for row in database.list()}
+    build_stones = sorted(s for s in statuses if s.startswith(f"b{build_id}-"))
+    assert build_stones == [f"b{build_id}-{i:03d}" for i in range(len(build_stones))], "site stones skipped or repeated"
+    for stone_id in build_stones:
+        assert (statuses[stone_id] == "placed") == (stone_id in in_wall), stone_id
+    events = database.events(build_id)
+    placed_steps = [e.step for e in events if e.kind == "placement"]
+    assert len(placed_steps) == len(set(placed_steps)), "a placement was executed twice"
+    assert set(placed_steps) == {r.step for r in records if r.status != "planned"}
+    stored = [e.stone_id for e in events if e.kind == "inventory"]
+    assert sorted(stored) == build_stones, "a stone was stored twice or without its record"
+    for record in records:
+        if record.status in ("placed", "refined"):
+            assert record.T_settled is not None and record.T_executed is not None
+
+
+@pytest.mark.timeout(600)
+def test_a_killed_build_resumes_from_its_last_step(tmp_path):
+    db, parts = tmp_path / "twin.db", tmp_path / "parts"
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(config=TINY), str(db), str(parts)],
+                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 400
+    killed_at = None
+    try:
+        while time.monotonic() < deadline and child.poll() is None:
+            time.sleep(0.2)
+            if not db.exists():
+                continue
+            try:
+                with Inventory(db, create=False) as database:
+                    done = [r for r in database.placements(1) if r.status != "planned"]
+            except Exception:
+                continue
+            if len(done) >= 2:
+                child.send_signal(signal.SIGKILL)
+                killed_at = len(done)
+                break
+    finally:
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+    assert killed_at is not None, "the build placed fewer than 2 stones before the deadline"
+
+    with Inventory(db) as database:
+        assert database.build(1)["status"] == "running"
+        _check_consistent(database, 1)
+        before = database.placements(1)
+        from drystone.planning.physics_check import ConvexPartsCache
+
+        outcome = resume_build(database, parts=ConvexPartsCache(parts), workers=1)
+        _check_consistent(database, 1)
+        after = database.placements(1)
+        assert any(e.kind == "resume" for e in database.events(1))
+        # Nothing committed before the kill changed, except what later settling legitimately moved.
+        for old, new in zip(before, after):
+            assert (old.stone_id, old.iteration) == (new.stone_id, new.iteration)
+            np.testing.assert_array_equal(old.T_planned, new.T_planned)
+        assert len(after) > len(before) or outcome.status != "running"
+        assert outcome.placed >= 1
+
+
+def test_build_config_round_trips_and_refuses_unknown_settings():
+    config = BuildConfig(**TINY)
+    assert BuildConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(Exception, match="unknown build settings"):
+        BuildConfig.from_dict({**config.to_dict(), "colour": "red"})
