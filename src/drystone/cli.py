@@ -3,6 +3,7 @@
     drystone run                          the main job on its embedded defaults: a small wall built in simulation
     drystone build --wall DESIGN.toml     build a wall in simulation, closed loop; --resume continues one
     drystone probe | report               stability probing; the checks and the report of a build
+    drystone view                         the web viewer of the twin (read-only)
     drystone stones generate|scan         procedural stones and simulated in-hand scans
     drystone digitize SCAN...             scans to stones in the inventory
     drystone inventory simulate|import|list|show|export
@@ -77,8 +78,8 @@ def _load_digitize_config(path):
     return load_config(DigitizeConfig, path)
 
 
-DEMO = {"wall": "demo", "stones": 40, "size_range": (0.3, 0.55), "inventory_min": 20, "inventory_max": 24,
-        "seeds": 3000, "top": 600, "passes": 1}
+DEMO = {"wall": "demo", "stones": 40, "size_range": (0.45, 0.7), "inventory_min": 20, "inventory_max": 24,
+        "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0}
 """The main job's embedded defaults: a 3 m x 1 m wall from 40 site stones, in under 10 minutes on 2 cores."""
 
 
@@ -90,13 +91,19 @@ def _build_progress(console):
 
     def progress(what: str, figures: dict) -> None:
         elapsed = time.perf_counter() - start
-        if what == "placed":
-            top, height = figures["top_m"], figures["design_height_m"]
-            eta = elapsed * (height - top) / top if 0 < top < height else 0.0
+        if what == "placed" and figures.get("skipped"):
+            console.print(f"[{elapsed:6.0f} s] skipped {figures['stone']} (step {figures['step']}): its planned pose runs "
+                          f"into a stone placed before it, as built")
+        elif what == "placed":
             removed = f", {figures['removed']} taken out" if figures["removed"] else ""
             console.print(f"[{elapsed:6.0f} s] placed {figures['stone']} (step {figures['step']}, error "
-                          f"{100 * figures['error_m']:.0f} cm{removed}): {figures['placed']} stones in the wall, top at "
-                          f"{top:.2f} of {height:.2f} m, ETA ~{eta / 60:.0f} min")
+                          f"{100 * figures['error_m']:.0f} cm{removed}): {figures['placed']} stones in the wall, highest at "
+                          f"{figures['top_m']:.2f} of {figures['design_height_m']:.2f} m")
+        elif what == "reached":
+            reached, target = figures["fraction"], figures["target"]
+            eta = f", ETA ~{elapsed * (target - reached) / reached / 60:.0f} min" if 0 < reached < target else ""
+            console.print(f"[{elapsed:6.0f} s] {figures['placed']} stones in the wall; its top reaches the design's over "
+                          f"{100 * reached:.0f} % of it (complete at {100 * target:.0f} %){eta}")
         elif what == "planned":
             console.print(f"[{elapsed:6.0f} s] planner iteration {figures['iteration']}: {figures['placements']} placements "
                           f"in {figures['seconds']:.0f} s" + (f" ({figures['reason']})" if figures["reason"] else ""))
@@ -110,8 +117,9 @@ def _build_progress(console):
 
 
 def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int:
-    from drystone.construction.loop import BuildConfig, build_wall, resume_build
     from drystone.construction.assessment import assess_and_report
+    from drystone.construction.loop import BuildConfig, build_wall, resume_build
+    from drystone.sim.execution import ExecutionErrorConfig
     from drystone.planning.physics_check import ConvexPartsCache
     from drystone.planning.wall import example_design, load_wall_design
     from drystone.twin.database import Inventory
@@ -131,15 +139,20 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
             design = example_design(wall) if wall in ("demo", "freestanding", "retaining_curved") and not Path(wall).exists() \
                 else load_wall_design(wall)
             size = tuple(args.size_range) if args.size_range else defaults.get("size_range", (0.4, 1.0))
+            execution = ExecutionErrorConfig(position_sigma_m=args.position_error or defaults.get("position_sigma_m", 0.05),
+                                             rotation_sigma_deg=args.rotation_error or defaults.get("rotation_sigma_deg", 5.0))
             config = BuildConfig(site_stones=args.stones or defaults.get("stones", 60), stone_size_range_m=size,
                                  inventory_min=args.inventory_min or defaults.get("inventory_min", 20),
                                  inventory_max=args.inventory_max or defaults.get("inventory_max", 40), seed=args.seed,
                                  planner_seeds=args.seeds or defaults.get("seeds", 20_000),
                                  planner_top=args.top or defaults.get("top", 5_000),
                                  planner_passes=args.passes or defaults.get("passes", 2),
-                                 simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations)
+                                 simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations, execution=execution,
+                                 site_folder=str(Path(args.import_folder).resolve()) if getattr(args, "import_folder", None) else None,
+                                 site_units=getattr(args, "units", None), site_scale=getattr(args, "scale", 1.0))
+            supply = f"the meshes in {config.site_folder}" if config.site_folder else f"{config.site_stones} generated site stones"
             console.print(f"drystone {__version__}: building {design.name!r} ({design.max_height_m:.1f} m high) from "
-                          f"{config.site_stones} site stones into {database.url}")
+                          f"{supply} into {database.url}")
             outcome = build_wall(design, database=database, config=config, parts=parts, workers=args.workers,
                                  progress=_build_progress(console))
         console.print(f"build {outcome.build_id} {outcome.status}: {outcome.reason}; {outcome.placed} stones in the wall "
@@ -195,6 +208,15 @@ def cmd_report(args: argparse.Namespace) -> int:
                                   probe=not args.no_probe)
     _console().print(f"build {build_id}: wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    try:
+        from drystone.viewer import ViewerConfig, run
+    except ImportError as error:  # pragma: no cover - the viewer extra is missing
+        raise DrystoneError(f"the viewer needs viser: pip install 'drystone[viewer]' ({error})") from None
+    return run(args.db, host=args.host, port=args.port, terrain=args.terrain, config=ViewerConfig(second_pass=args.meshes),
+               print_url=lambda url: _console().print(f"drystone viewer at {url} (read-only; Ctrl-C stops it)"))
 
 
 def cmd_inventory_simulate(args: argparse.Namespace) -> int:
@@ -547,9 +569,13 @@ def build_parser() -> argparse.ArgumentParser:
         with_db(p)
         if not main_job:
             p.add_argument("--wall", help="the wall design (TOML), or a shipped one: demo, freestanding, retaining_curved")
+            p.add_argument("--import", dest="import_folder", default=None, metavar="FOLDER",
+                           help="meshes of real stones to lie on the site instead of generated ones")
+            p.add_argument("--units", default=None, help="units of the imported meshes (m, cm, mm, ...)")
+            p.add_argument("--scale", type=float, default=1.0, help="scale of the imported meshes (e.g. 5 for hand-sized scans)")
         p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 40)")
         p.add_argument("--size-range", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
-                       help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.3 0.55)")
+                       help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.45 0.7)")
         p.add_argument("--inventory-min", type=int, default=None, help="inventory topped up to this before each iteration (20)")
         p.add_argument("--inventory-max", type=int, default=None, help="and to this when the planner finds nothing (40)")
         p.add_argument("--seed", type=int, default=0)
@@ -557,6 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")
         p.add_argument("--passes", type=int, choices=(1, 2), default=None, help="registration+physics passes (2; demo 1)")
         p.add_argument("--perfect-scan", action="store_true", help="digitize from the true meshes instead of simulated scans")
+        p.add_argument("--position-error", type=float, default=None,
+                       help="machine release error, std per horizontal axis, metres (0.05; demo 0.03)")
+        p.add_argument("--rotation-error", type=float, default=None,
+                       help="machine release error, std of the rotation angle, degrees (5; demo 3)")
         p.add_argument("--max-iterations", type=int, default=200, help="planner iterations in this run (it can be resumed)")
         p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
         p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="BUILD_ID",
@@ -571,6 +601,13 @@ def build_parser() -> argparse.ArgumentParser:
     build_command = with_build(commands.add_parser("build", help="build a wall in simulation, closed loop (resumable)"),
                        main_job=False)
     build_command.set_defaults(func=cmd_build)
+    view = with_db(commands.add_parser("view", help="web viewer of the twin: wall, candidates, inventory, history, terrain"))
+    view.add_argument("--terrain", metavar="DIR", help="folder of height maps (drystone excavate --out; survey/design maps too)")
+    view.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
+    view.add_argument("--port", type=int, default=8080, help="port (a taken one moves to the next free; 0: any)")
+    view.add_argument("--meshes", choices=("full", "low", "none"), default="full",
+                      help="what replaces the coarse first pass: full meshes, low ones, or nothing (machines without a GPU)")
+    view.set_defaults(func=cmd_view)
     probe = with_db(commands.add_parser("probe", help="push a build's stones in physics; report those that slip or rock"))
     probe.add_argument("--build", type=int, default=None, help="build id (default: the latest)")
     probe.add_argument("--threshold", type=float, default=0.3, help="push force as a fraction of each stone's weight (0.3)")

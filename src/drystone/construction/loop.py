@@ -35,12 +35,23 @@ import numpy as np
 
 from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.construction.refinement import RefinementConfig, ground_height, refine_pose
-from drystone.construction.site import SITE_BATCH, StoredStone, site_batch, site_ground_extent, store_stones
+from drystone.construction.site import (
+    SITE_BATCH,
+    SiteStone,
+    StoredStone,
+    imported_site,
+    site_batch,
+    site_ground_extent,
+    store_stones,
+)
 from drystone.errors import InputError
-from drystone.geometry.transforms import pose_error, rotation_angle, transform_points
+from drystone.geometry.distance_field import sample_together
+from drystone.geometry.sampling import sample_surface
+from drystone.geometry.transforms import invert_transform, pose_error, rotation_angle, transform_points
 from drystone.planning.executor import LocalExecutor
 from drystone.planning.physics_check import ConvexPartsCache
 from drystone.planning.planner import REJECTIONS, PlannerConfig, PlanResult, plan
+from drystone.planning.rim import find_rim
 from drystone.planning.scene import PlacedStone, Scene
 from drystone.planning.seeding import SeedingConfig
 from drystone.planning.wall import WallDesign, parse_wall_design, wall_design_toml, wall_from_design
@@ -52,7 +63,7 @@ from drystone.stones.record import Stone
 from drystone.twin.database import Inventory
 
 Progress = Callable[[str, dict[str, Any]], None]
-"""progress(what, figures): what in ("inventory", "planning", "planned", "placed", "finished")."""
+"""progress(what, figures): what in ("inventory", "reached", "planning", "planned", "placed", "finished")."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,7 +71,14 @@ class BuildConfig:
     """Settings of a build; every field is stored with the build so that a resumed run uses the same."""
 
     site_stones: int = 60
-    """Generated stones lying on the site (the supply); the build stops when they run out."""
+    """Stones lying on the site (the supply); the build stops when they run out."""
+    site_folder: str | None = None
+    """Meshes of real stones (a folder of OBJ/PLY/STL/...) to use as the site's stones instead of
+    generated ones, in file-name order (at most site_stones of them)."""
+    site_units: str | None = None
+    """Units of the site meshes (None: inferred from their size, with a warning)."""
+    site_scale: float = 1.0
+    """Scale applied to the site meshes (e.g. 5 to make hand-sized scans boulder-sized)."""
     stone_size_range_m: tuple[float, float] = (0.4, 1.0)
     """Range of the stones' intermediate axis."""
     inventory_min: int = 20
@@ -82,8 +100,16 @@ class BuildConfig:
     """A released stone that turns this far while settling settled badly: it is taken out."""
     disturbed_m: float = 0.03
     """A wall stone knocked this far (less than fell_distance_m) is mapped and refined again."""
+    max_planned_penetration_m: float = 0.03
+    """A planned placement whose pose runs this deep into a stone placed (as refined) since it was
+    planned is skipped: the as-built wall differs from the one it was planned on."""
     max_attempts_per_stone: int = 2
     """A stone taken out this many times is retired (status "removed")."""
+    complete_within_m: float = 0.2
+    """The wall is complete when its top lies within this of the design's top over complete_fraction
+    of it (irregular stones leave a ragged top: about half a course of the paper's stones)."""
+    complete_fraction: float = 0.8
+    """Share of the design's top surface that must be reached."""
     max_iterations: int = 200
     settle_time_s: float = 3.0
     """Simulated seconds the wall may take to come to rest after each placement."""
@@ -207,6 +233,7 @@ class _Loop:
         self.stones: dict[str, Stone] = {s.id: s for s in database.get_all() if s.id.startswith(prefix)}
         self.records: dict[int, PlacementRecord] = {r.step: r for r in database.placements(build_id)}
         self.planner_config = self.config.planner()
+        self._imported: list[SiteStone] | None = None
         self.lidar = SiteLidarConfig()
         self.refinement = RefinementConfig()
         self.started = time.perf_counter()
@@ -250,6 +277,11 @@ class _Loop:
             if len(inventory) < self.config.inventory_min:
                 self.top_up(self.config.inventory_min - len(inventory))
                 inventory = self.inventory()
+            reached = self.top_reached()
+            self.report("reached", fraction=reached, target=self.config.complete_fraction, placed=len(self.in_wall()))
+            if reached >= self.config.complete_fraction:
+                return self.finish("finished", f"the wall is complete: its top is within {self.config.complete_within_m:g} m "
+                                               f"of the design over {100 * reached:.0f} % of it")
             if not inventory:
                 return self.finish("stopped", "the site has no stones left and the inventory is empty")
             result = self.plan(inventory)
@@ -275,39 +307,69 @@ class _Loop:
         self.report("finished", status=status, reason=reason, placed=len(self.in_wall()))
         return self.outcome(status, reason)
 
+    def top_reached(self) -> float:
+        """Share of the design's top surface (M_b faces facing up) that the structure's top (M~_r of
+        the rim step, Eq. 1) reaches within complete_within_m."""
+        if not self.in_wall():
+            return 0.0
+        rim = find_rim(self.wall, self.twin_scene(), config=self.planner_config.rim)
+        if rim.top is None:
+            return 0.0
+        v, f = self.wall.volume_vertices, self.wall.volume_faces
+        normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        up = normals[:, 2] > 0.7 * np.linalg.norm(normals, axis=1)
+        if not up.any():
+            return 0.0
+        top, _, _ = sample_surface(v, f[up], 1000, rng=np.random.default_rng(0))
+        return float(np.mean(rim.top.height(top[:, :2]) >= top[:, 2] - self.config.complete_within_m))
+
     # --- inventory --------------------------------------------------------------------------
     def site_taken(self) -> int:
         return len(self.stones)
 
+    def site_size(self) -> int:
+        if self.config.site_folder is None:
+            return self.config.site_stones
+        return min(self.config.site_stones, len(self.imported_site()))
+
+    def imported_site(self) -> list[SiteStone]:
+        if self._imported is None:
+            self._imported = imported_site(self.config.site_folder, units=self.config.site_units, scale=self.config.site_scale)
+        return self._imported
+
     def site_left(self) -> int:
-        return self.config.site_stones - self.site_taken()
+        return self.site_size() - self.site_taken()
+
+    def site_stones(self, first: int, last: int) -> list[tuple[int, SiteStone]]:
+        """Site stones ``first`` to ``last - 1``."""
+        if self.config.site_folder is not None:
+            return list(enumerate(self.imported_site()))[first:last]
+        generator = StoneGeneratorConfig(intermediate_axis_range_m=tuple(self.config.stone_size_range_m))
+        stones = []
+        for batch in range(first // SITE_BATCH, (last - 1) // SITE_BATCH + 1):
+            for offset, site_stone in enumerate(site_batch(batch, seed=self.config.seed, config=generator)):
+                if first <= batch * SITE_BATCH + offset < last:
+                    stones.append((batch * SITE_BATCH + offset, site_stone))
+        return stones
 
     def top_up(self, count: int) -> None:
         """Pick, scan, digitize and store up to ``count`` more site stones, one transaction each."""
         first = self.site_taken()
-        last = min(first + count, self.config.site_stones)
+        last = min(first + count, self.site_size())
         if last <= first:
             return
-        generator = StoneGeneratorConfig(intermediate_axis_range_m=tuple(self.config.stone_size_range_m))
-        jobs = []
-        for batch in range(first // SITE_BATCH, (last - 1) // SITE_BATCH + 1):
-            stones = site_batch(batch, seed=self.config.seed, config=generator)
-            for offset, generated in enumerate(stones):
-                index = batch * SITE_BATCH + offset
-                if first <= index < last:
-                    jobs.append((index, f"{self.id_prefix}{index:03d}", generated))
+        jobs = [(index, f"{self.id_prefix}{index:03d}", site_stone) for index, site_stone in self.site_stones(first, last)]
         self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
 
         def stored(item: StoredStone) -> None:
             stone = item.stone
             stone = dataclasses.replace(stone, provenance={**stone.provenance, "build": self.build_id,
-                                                           "site_index": item.site_index,
-                                                           "finding": "true site segments (no perception yet)"})
-            self.database.add(stone, source="simulated in-hand scan" if self.config.simulated_scan else "generated")
-            self.stones[stone.id] = stone
-            self.commit(events=[EventRecord(step=self.step, kind="inventory", stone_id=stone.id, detail={
+                                                           "site_index": item.site_index})
+            self.commit(new_stones=[(stone, str(stone.provenance.get("source", "site")))],
+                        events=[EventRecord(step=self.step, kind="inventory", stone_id=stone.id, detail={
                 "site_index": item.site_index, "T_site": item.T_site.tolist(), "T_stored_settled": item.T_stored_settled.tolist(),
                 "T_stored_refined": item.T_stored_refined.tolist(), "digitization": item.digitization})])
+            self.stones[stone.id] = stone
             self.report("inventory", stored=stone.id, inventory=len(self.inventory()))
 
         store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
@@ -350,12 +412,38 @@ class _Loop:
     def body(self, stone: Stone, T: np.ndarray) -> RigidBody:
         return RigidBody.from_stone(stone, T, convex_parts=self.parts(stone))
 
+    def skip_if_invalid(self, record: PlacementRecord, wall_records: list[PlacementRecord]) -> bool:
+        """Skip a planned placement that now runs into a stone placed after it was planned (as refined)."""
+        stone = self.stones[record.stone_id]
+        since = [r for r in wall_records if r.iteration == record.iteration]
+        points = transform_points(record.T_planned, stone.low_vertices)
+        deepest = 0.0
+        for other in since:
+            local = transform_points(invert_transform(other.T_believed), points)
+            (distance, _), = sample_together((self.stones[other.stone_id].distance_field,), local)
+            deepest = max(deepest, float(-distance.min()))
+        if deepest <= self.config.max_planned_penetration_m:
+            return False
+        skipped = dataclasses.replace(record, status="removed", note="skipped: its planned pose runs into an earlier placement")
+        self.commit(placements=[skipped], events=[EventRecord(step=record.step, kind="skipped", stone_id=stone.id,
+                                                             detail={"penetration_m": deepest})])
+        self.records[record.step] = skipped
+        self.report("placed", step=record.step, stone=stone.id, removed=1, placed=len(self.in_wall()),
+                    top_m=self.top_m(), design_height_m=self.design.max_height_m, error_m=float("nan"), skipped=True)
+        return True
+
+    def top_m(self) -> float:
+        return max((float(transform_points(r.T_believed, self.stones[r.stone_id].low_vertices)[:, 2].max())
+                    for r in self.in_wall()), default=0.0)
+
     def execute(self, record: PlacementRecord) -> None:
         """Place one planned stone: release with error, settle the wall, map, refine, supervise, commit."""
         config = self.config
         rng = np.random.default_rng([config.seed, record.step, 3])
         stone = self.stones[record.stone_id]
         wall_records = self.in_wall()
+        if self.skip_if_invalid(record, wall_records):
+            return
         T_error = perturbed_pose(record.T_planned, rng=rng, config=config.execution)
         obstacles = [(self.stones[r.stone_id].distance_field, r.T_settled) for r in wall_records]
         T_release, _ = back_off(stone.low_vertices, T_error, record.n_place, obstacles,
@@ -446,10 +534,8 @@ class _Loop:
             "refinement": refinement_detail, "disturbed": [changed[s].stone_id for s in disturbed]}))
         self.commit(placements=list(changed.values()), events=events, statuses=statuses)
         self.records.update(changed)
-        top = max((float(transform_points(r.T_believed, self.stones[r.stone_id].low_vertices)[:, 2].max())
-                   for r in self.in_wall()), default=0.0)
         self.report("placed", step=record.step, stone=stone.id, removed=len(removed_steps), placed=len(self.in_wall()),
-                    top_m=top, design_height_m=self.design.max_height_m, error_m=planned_vs_settled[0])
+                    top_m=self.top_m(), design_height_m=self.design.max_height_m, error_m=planned_vs_settled[0])
 
 
 def _iteration_arrays(result: PlanResult) -> dict[str, np.ndarray]:

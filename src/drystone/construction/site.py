@@ -12,8 +12,9 @@ What is simulated and what stands in (named so in every stone's provenance and i
 - **The physical stone** from digitization on is its digitized mesh: the simulated world and the
   twin share the stone's shape, and differ in its pose (execution error, settling, refinement).
 
-Site stones come in batches of generated stones (`site_batch`), each batch from its own seed, so a
-resumed build regenerates exactly the stones it had.
+Site stones are generated in batches (`site_batch`), each batch from its own seed, so a resumed
+build regenerates exactly the stones it had; or they are a user's meshes (`imported_site`: scans
+of real stones, in file-name order).
 """
 
 from __future__ import annotations
@@ -26,15 +27,17 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from drystone.construction.inventory import _digitize_generated, _digitize_mesh
 from drystone.construction.refinement import RefinementConfig, refine_pose
+from drystone.errors import InputError
+from drystone.geometry.io import MESH_SUFFIXES, read_mesh
 from drystone.geometry.transforms import make_transform, pose_error, rotation_about_axis, transform_points
 from drystone.planning.wall import WallTarget
-from drystone.sim.inhand_scan import InHandScanConfig
+from drystone.sim.inhand_scan import InHandScanConfig, simulate_inhand_scan
 from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
 from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
-from drystone.sim.stones import GeneratedStone, StoneGeneratorConfig, generate_stones
-from drystone.stones.digitize import DigitizeConfig
+from drystone.sim.stones import MATERIAL_DENSITY_KG_M3, StoneGeneratorConfig, generate_stones
+from drystone.stones.accuracy import digitization_error
+from drystone.stones.digitize import DigitizeConfig, digitize_points, stone_from_mesh
 from drystone.stones.record import Stone
 
 SITE_BATCH = 10
@@ -57,9 +60,71 @@ class StoredStone:
     """Errors of the digitized stone against its generated truth (`DigitizationError`)."""
 
 
-def site_batch(batch: int, *, seed: int, config: StoneGeneratorConfig) -> list[GeneratedStone]:
-    """The ``batch``-th batch of SITE_BATCH site stones of a build with ``seed``."""
-    return generate_stones(SITE_BATCH, seed=int(np.random.SeedSequence([seed, batch]).generate_state(1)[0]), config=config)
+@dataclass(frozen=True, kw_only=True, eq=False)
+class SiteStone:
+    """A stone lying on the site as the simulation knows it: its true shape (centred at its centroid)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    density_kg_m3: float
+    source: dict
+    """Where it came from (generator settings or the mesh file), kept in the digitized stone's provenance."""
+
+    @property
+    def mesh(self) -> trimesh.Trimesh:
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+
+def site_batch(batch: int, *, seed: int, config: StoneGeneratorConfig) -> list[SiteStone]:
+    """The ``batch``-th batch of SITE_BATCH generated site stones of a build with ``seed``."""
+    generated = generate_stones(SITE_BATCH, seed=int(np.random.SeedSequence([seed, batch]).generate_state(1)[0]), config=config)
+    return [SiteStone(vertices=g.vertices, faces=g.faces, density_kg_m3=g.density_kg_m3,
+                      source={"source": "generated stone", "form": g.form, "material": g.material, "seed": g.seed})
+            for g in generated]
+
+
+def imported_site(folder: str | os.PathLike, *, units: str | None = None, scale: float = 1.0,
+                  density_kg_m3: float = MATERIAL_DENSITY_KG_M3["gneiss"]) -> list[SiteStone]:
+    """The meshes in ``folder`` (OBJ, PLY, STL, OFF, glTF; by file name) as site stones, scaled by ``scale``."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"the site folder {str(folder)!r} does not exist")
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not paths:
+        raise InputError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in {str(folder)!r}")
+    if not scale > 0:
+        raise InputError(f"scale must be positive, got {scale}")
+    stones = []
+    for path in paths:
+        vertices, faces, read_units = read_mesh(path, units=units)
+        mesh = trimesh.Trimesh(vertices * scale, faces, process=True)
+        if not mesh.is_watertight or not mesh.volume > 0:
+            raise InputError(f"mesh {path.name!r} is not a closed, outward-facing solid: it cannot be a site stone")
+        mesh.apply_translation(-mesh.center_mass)
+        stones.append(SiteStone(vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces), density_kg_m3=density_kg_m3,
+                                source={"source": str(path), "units": read_units, "scale": scale}))
+    return stones
+
+
+def _digitize_site_stone(job) -> tuple[Stone, object]:
+    """Scan one site stone in hand and digitize it (or digitize its true mesh: a perfect scan)."""
+    stone_id, site_stone, seed, scan_config, config, simulated = job
+    provenance = {**site_stone.source, "grasp": "simple stand-in grasp across the intermediate axis (no grasp planner yet)",
+                  "finding": "true site segments (no perception yet)"}
+    if not simulated:
+        stone = stone_from_mesh(site_stone.vertices, site_stone.faces, stone_id=stone_id, density_kg_m3=site_stone.density_kg_m3,
+                                config=config, provenance={**provenance, "scan": "perfect (the true mesh)"}).stone
+        return stone, None
+    rng = np.random.default_rng(seed)
+    scan = simulate_inhand_scan(site_stone.vertices, site_stone.faces, rng=rng, config=scan_config)
+    result = digitize_points(scan.points_ee, stone_id=stone_id, jaws=scan.jaws, density_kg_m3=site_stone.density_kg_m3,
+                             config=config, provenance={**provenance, "scan": "simulated in-hand scan",
+                                                        "scan_duration_s": scan.duration_s})
+    truth = digitization_error(result.stone, transform_points(scan.T_ee_stone, site_stone.vertices), site_stone.faces,
+                               rng=np.random.default_rng(seed))
+    return result.stone, truth
 
 
 def stock_slot(index: int, wall: WallTarget, *, spacing_m: float = 2.5, per_row: int = 8) -> np.ndarray:
@@ -79,15 +144,6 @@ def site_ground_extent(wall: WallTarget, stock_slots: int, *, spacing_m: float =
     return (float(lower[0] - margin_m), float(y_low - margin_m)), (float(x_high + margin_m), float(upper[1] + margin_m))
 
 
-def _digitize_scanned(job) -> tuple[Stone, object]:
-    result, truth = _digitize_generated(job)
-    return result.stone, truth
-
-
-def _digitize_perfectly(job) -> tuple[Stone, None]:
-    return _digitize_mesh(job), None
-
-
 def _hull_body(name: str, vertices: np.ndarray, mass_kg: float, inertia: np.ndarray, T: np.ndarray) -> RigidBody:
     hull = trimesh.convex.convex_hull(vertices)
     return RigidBody(name=name, convex_parts=(np.asarray(hull.vertices),), mass_kg=mass_kg, inertia_kg_m2=inertia,
@@ -101,7 +157,7 @@ def _resting_start(vertices: np.ndarray, xy: np.ndarray, yaw: float, ground_z: f
 
 
 def store_stones(
-    generated: Sequence[tuple[int, str, GeneratedStone]],
+    generated: Sequence[tuple[int, str, SiteStone]],
     *,
     wall: WallTarget,
     ground: HeightField,
@@ -121,23 +177,20 @@ def store_stones(
     digitized from its true mesh (a perfect scan: faster, for tests)."""
     if not generated:
         return []
-    if simulated_scan:
-        jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize)
-                for index, stone_id, g in generated]
-        digitizer = _digitize_scanned
-    else:
-        jobs = [(stone_id, g, digitize) for _, stone_id, g in generated]
-        digitizer = _digitize_perfectly
+    jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize, simulated_scan)
+            for index, stone_id, g in generated]
+    digitizer = _digitize_site_stone
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     world = PhysicsWorld(*ground_mesh, config=physics)
     stored = []
 
-    def finish(index: int, generated_stone: GeneratedStone, stone: Stone, truth) -> None:
+    def finish(index: int, site_stone: SiteStone, stone: Stone, truth) -> None:
         rng = np.random.default_rng([seed, index, 2])
         site_xy = stock_slot(index, wall) + np.array([0.0, -1.2])
-        mesh = generated_stone.to_trimesh()
-        site_start = _resting_start(generated_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
-        T_site = world.drop(_hull_body(f"site-{index}", generated_stone.vertices, generated_stone.mass_kg,
+        mesh = site_stone.mesh
+        mesh.density = site_stone.density_kg_m3
+        site_start = _resting_start(site_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
+        T_site = world.drop(_hull_body(f"site-{index}", site_stone.vertices, float(mesh.mass),
                                        np.asarray(mesh.moment_inertia, dtype=float), site_start)).T_world_body_final
         release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
                                  float(ground.heights_m.min()))

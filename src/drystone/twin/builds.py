@@ -167,9 +167,11 @@ class BuildLog:
         statuses: Iterable[tuple[str, str, str]] = (),
         state: dict[str, Any] | None = None,
         iteration: dict[str, Any] | None = None,
+        new_stones: Sequence[tuple[Any, str]] = (),
     ) -> None:
         """Write one step of the loop, all or nothing.
 
+        new_stones: (Stone, source) pairs to add to the inventory (status "in_inventory") in the same transaction.
         placements: new or changed placement records (matched by step); events: appended;
         statuses: (stone id, new status, note) changes (a stone already in that status is left);
         state: the loop's counters after the step; iteration: a planner iteration to record
@@ -179,6 +181,12 @@ class BuildLog:
             build = session.get(BuildRow, build_id, with_for_update=True)
             if build is None:
                 raise InputError(f"no build with id {build_id} in the database")
+            now = utc_now()
+            for stone, source in new_stones:
+                row, history = self._rows(stone, status="in_inventory", source=source, note=f"build {build_id}", now=now)
+                session.add(row)
+                session.add_all(history)
+                session.flush()
             existing = {row.step: row for row in session.scalars(
                 select(PlacementRow).where(PlacementRow.build_id == build_id,
                                            PlacementRow.step.in_([int(p.step) for p in placements]))).all()}

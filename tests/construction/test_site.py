@@ -1,0 +1,47 @@
+"""The site: generated batches are reproducible, imported meshes become site stones, stones are stored and refined."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from drystone.construction.site import imported_site, site_batch, stock_slot, store_stones
+from drystone.errors import InputError
+from drystone.planning.scene import Scene
+from drystone.planning.wall import example_wall
+from drystone.sim.physics import HeightField
+from drystone.sim.stones import StoneGeneratorConfig
+
+
+def test_a_site_batch_is_the_same_every_time_and_batches_differ():
+    config = StoneGeneratorConfig(intermediate_axis_range_m=(0.3, 0.4), grid_nodes_longest_axis=24, target_faces=600)
+    first, again, second = (site_batch(b, seed=7, config=config) for b in (0, 0, 1))
+    np.testing.assert_array_equal(first[3].vertices, again[3].vertices)
+    assert not np.array_equal(first[0].vertices, second[0].vertices)
+
+
+def test_imported_meshes_become_centred_site_stones(tmp_path, shared_data):
+    folder = tmp_path / "site"
+    folder.mkdir()
+    for name in ("stone_000.obj", "stone_001.obj"):
+        (folder / name).write_bytes((shared_data / "stones-stonepacking3d" / name).read_bytes())
+    stones = imported_site(folder, units="cm", scale=5.0)
+    assert len(stones) == 2 and stones[0].source["source"].endswith("stone_000.obj")
+    raw = trimesh.load(folder / "stone_000.obj", force="mesh")
+    assert stones[0].mesh.volume == pytest.approx(raw.volume * 0.01**3 * 5.0**3, rel=1e-6)
+    np.testing.assert_allclose(stones[0].mesh.center_mass, 0.0, atol=1e-9)
+    with pytest.raises(InputError, match="no meshes"):
+        imported_site(tmp_path / "site" / "..", units="cm")
+
+
+def test_a_stored_stone_rests_in_its_slot_and_its_refined_pose_is_close_to_the_truth():
+    wall = example_wall("demo")
+    scene = Scene.flat_ground((-4.0, -8.0), (8.0, 4.0), cell_m=0.5)
+    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
+    config = StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.4), grid_nodes_longest_axis=32, target_faces=1500)
+    (site_stone,) = site_batch(0, seed=1, config=config)[:1]
+    (stored,) = store_stones([(0, "s-000", site_stone)], wall=wall, ground=ground,
+                             ground_mesh=(scene.ground_vertices, scene.ground_faces), seed=1, workers=1, simulated_scan=False)
+    np.testing.assert_allclose(stored.T_stored_settled[:2, 3], stock_slot(0, wall), atol=0.1)
+    lowest = (stored.stone.low_vertices @ stored.T_stored_settled[:3, :3].T + stored.T_stored_settled[:3, 3])[:, 2].min()
+    assert lowest == pytest.approx(0.0, abs=0.01)  # resting on the ground
+    assert stored.digitization["refined"] and stored.digitization["refinement_error"][0] < 0.01
