@@ -94,6 +94,10 @@ class BuildConfig:
     execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
     simulated_scan: bool = True
     """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""
+    release_lift_m: float = 0.05
+    """A release whose first contact is higher than this above the planned pose is tried again."""
+    release_attempts: int = 4
+    """Approaches per placement (the lowest first contact is released when none is low enough)."""
     fell_distance_m: float = 0.3
     """A stone that moves this far while the wall settles has fallen: it is taken out."""
     settled_badly_deg: float = 30.0
@@ -126,8 +130,8 @@ class BuildConfig:
             raise InputError(f"stone_size_range_m must be 0 < low <= high, got {self.stone_size_range_m}")
         if self.planner_passes not in (1, 2) or self.planner_seeds < 1 or self.planner_top < 1:
             raise InputError("planner_passes must be 1 or 2, planner_seeds and planner_top >= 1")
-        if self.max_attempts_per_stone < 1 or self.max_iterations < 1:
-            raise InputError("max_attempts_per_stone and max_iterations must be >= 1")
+        if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1:
+            raise InputError("max_attempts_per_stone, max_iterations and release_attempts must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -444,10 +448,19 @@ class _Loop:
         wall_records = self.in_wall()
         if self.skip_if_invalid(record, wall_records):
             return
-        T_error = perturbed_pose(record.T_planned, rng=rng, config=config.execution)
+        # The machine lowers the stone along its approach to first contact. When first contact
+        # comes far above the planned pose (the error wedged it on a neighbour), it lifts the stone
+        # and approaches again, a few times, and then releases at the lowest contact it found.
         obstacles = [(self.stones[r.stone_id].distance_field, r.T_settled) for r in wall_records]
-        T_release, _ = back_off(stone.low_vertices, T_error, record.n_place, obstacles,
-                                lambda xy: ground_height(self.ground, xy), config=config.execution)
+        tries = []
+        for attempt in range(config.release_attempts):
+            T_error = perturbed_pose(record.T_planned, rng=rng, config=config.execution)
+            T_try, lift = back_off(stone.low_vertices, T_error, record.n_place, obstacles,
+                                   lambda xy: ground_height(self.ground, xy), config=config.execution)
+            tries.append((lift, T_try))
+            if lift <= config.release_lift_m:
+                break
+        lift, T_release = min(tries, key=lambda t: t[0])
         # The stones near the new one move with it; the rest of the wall is held (it was at rest).
         reach = float(np.linalg.norm(stone.low_vertices, axis=1).max()) + config.settle_reach_m
         near = [r for r in wall_records if np.linalg.norm(r.T_settled[:3, 3] - T_release[:3, 3])
@@ -530,6 +543,7 @@ class _Loop:
         planned_vs_settled = pose_error(record.T_planned, T_new)
         events.insert(0, EventRecord(step=record.step, kind="placement", stone_id=stone.id, detail={
             "planned_vs_settled": list(planned_vs_settled), "released_moved_m": new_moved, "released_turned_deg": new_turned,
+            "release_attempts": len(tries), "release_lift_m": lift,
             "settle": {"rested": settled.rested, "simulated_s": settled.simulated_s, "reason": settled.reason},
             "refinement": refinement_detail, "disturbed": [changed[s].stone_id for s in disturbed]}))
         self.commit(placements=list(changed.values()), events=events, statuses=statuses)

@@ -18,7 +18,7 @@ import numpy as np
 from drystone.errors import InputError
 from drystone.geometry.distance_field import sample_together
 from drystone.geometry.sampling import sample_surface_by_density
-from drystone.geometry.transforms import invert_transform, transform_points
+from drystone.geometry.transforms import invert_transform, rotation_about_axis, transform_points
 from drystone.planning.scene import PlacedStone
 from drystone.sim.physics import HeightField
 from drystone.stones.record import Stone
@@ -35,6 +35,12 @@ class RefinementConfig:
     correspondence_m: tuple[float, ...] = (0.1, 0.05, 0.02)
     """Maximum correspondence distance of each ICP stage, coarse to fine (the release error is ~0.1 m)."""
     iterations_per_stage: int = 30
+    start_offsets_m: float = 0.12
+    """ICP starts from the approximate pose and from it moved by this along x and y (a 3 x 3 grid):
+    a stone that moved further than the first correspondence distance while settling is still found."""
+    start_yaws_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)
+    """... and turned by these about the vertical; the start whose first stage fits the most
+    sample points is refined to the end."""
     sample_density_per_m2: float = 1500.0
     """Points sampled on the stone mesh for ICP (per m^2 of surface)."""
     min_points: int = 60
@@ -122,13 +128,30 @@ def refine_pose(
     target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.08, max_nn=30))
     target.orient_normals_towards_camera_location(T_approximate[:3, 3])
     # Normals pointed at the stone's centre face inward; ICP point-to-plane needs only the line.
-    T = T_approximate.copy()
-    result = None
-    for distance in config.correspondence_m:
-        result = o3d.pipelines.registration.registration_icp(
-            source, target, distance, T,
-            o3d.pipelines.registration.TransformationEstimationPointToPlane(o3d.pipelines.registration.TukeyLoss(k=0.5 * distance)),
-            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=config.iterations_per_stage))
+    registration = o3d.pipelines.registration
+
+    def icp(start: np.ndarray, distance: float):
+        return registration.registration_icp(
+            source, target, distance, start,
+            registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=0.5 * distance)),
+            registration.ICPConvergenceCriteria(max_iteration=config.iterations_per_stage))
+
+    best = None
+    steps = (-config.start_offsets_m, 0.0, config.start_offsets_m) if config.start_offsets_m > 0 else (0.0,)
+    for yaw in config.start_yaws_deg or (0.0,):
+        R = rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.deg2rad(yaw))
+        for dx in steps:
+            for dy in steps:
+                start = T_approximate.copy()
+                start[:3, :3] = R @ start[:3, :3]
+                start[:3, 3] += np.array([dx, dy, 0.0])
+                coarse = icp(start, config.correspondence_m[0])
+                if best is None or coarse.fitness > best.fitness + 1e-9:
+                    best = coarse
+    result = best
+    T = np.asarray(result.transformation, dtype=float).copy()
+    for distance in config.correspondence_m[1:]:
+        result = icp(T, distance)
         T = np.asarray(result.transformation, dtype=float).copy()
     assert result is not None
     if result.fitness <= 0.0:

@@ -1,0 +1,690 @@
+"""Grasp hypotheses on a stone's points: sampling, collision, force closure and ranking.
+
+Paper, "Grasp planning": "We generated grasp hypotheses for a two-finger gripper model by sampling
+surface points on the point cloud representation of the object instance. For each sample point,
+a local reference frame was assigned with its x axis pointing along the normal and its z axis in
+the direction of minimal curvature. A convex polyhedral gripper collision model was aligned with
+the reference frame and moved along the normal direction with several opening angles until the
+palm or jaws were in contact with the sampling point cloud." Valid grasps are "collision-free and
+have contact wrenches that span the object's centroid (force closure)", "further ranked by a
+task-specific heuristic cost".
+
+Here, per sample point s with outward normal n and minimal-curvature axis a (the eigenvector of
+the smallest eigenvalue of the neighbouring normals' scatter, GPD's frame), the gripper's EE frame
+(`drystone.grasping.gripper`) gets z = n (it approaches along -n), its jaw width x along a and
+the closing axis y = z cross x; `GraspConfig.rotations` turns x and y about n as well. For each
+opening the gripper descends along -n from far away until its palm or a jaw first comes within
+``collision_margin_m`` of a point of the object or the obstacles: the descent is one maximum over
+the points under the boxes' footprints, no stepping. It is then moved along its closing axis so
+that both jaws are equally far from the object and touch it at the same time (an asymmetric
+closure shoves the stone before the second jaw arrives, one of the paper's failure causes).
+
+Validity (`evaluate_grasp`), in this order, each failure counted under its name in
+`GraspSet.rejected`: ``collision`` (an obstacle point within the margin of a box, or between
+the jaws where they close), ``no_contact`` (too few object points between the jaws, or a closed
+width outside the opening range), ``not_antipodal`` (no contact on a jaw whose surface normal
+lies within the friction cone of that jaw's closing direction: the two-finger condition of
+Nguyen 1988; it rejects pinches across an edge or a wedge), ``no_force_closure`` (the friction
+cone wrenches of the antipodal contacts about the centroid do not positively span R^6) and
+``unreachable`` (`drystone.grasping.gripper.reach`).
+
+Contact model: a point contact with Coulomb friction at each object point on a jaw's contact
+patch, its normal the object's surface normal there (the cloud's normal), the friction cone
+linearised by ``friction_cone_edges`` edges. Force closure: the wrenches w = (f, (p - c) x f / L)
+(c the centroid, L the grasp's size) positively span R^6, tested as rank 6 plus each of the twelve
+unit wrenches +-e_i being a non-negative combination of W's columns (NNLS, 12 x ~0.05 ms instead
+of a linear program's ~8 ms); `Grasp.closure_margin` is the smallest 1 / sum(lam) over them.
+
+Ranking (the "task-specific heuristic cost", lower is better), each term in [0, 1] times its
+weight in `GraspConfig`: ``centring`` (distance from the centroid to the closing line through the
+contact patches' centre, over the stone's half size: off-centre grasps twist in the jaws),
+``holding`` (that offset's gravity torque m g d over what the jaws hold against a twist,
+2 mu F ``holding_radius_m``; 0 when the mass is unknown: heavy stones must be held centred),
+``contact_area`` (1 - the smaller jaw's contact patch area over a quarter of the pad area),
+``from_above`` ((1 - z_ee . up) / 2: the arm works best from above), ``clearance`` (1 - the
+distance of the obstacles from the gripper over ``clearance_reference_m``) and ``wrist_effort``
+(horizontal offset of the centroid from the wrist point over wrist offset plus the stone's half
+size: the gravity torque the wrist must hold).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import nnls
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from drystone.errors import EmptyInputError, InputError
+from drystone.geometry.transforms import check_transform, rotation_angle
+from drystone.grasping.gripper import (
+    ArmConfig,
+    GripperConfig,
+    gripper_boxes,
+    gripper_clearance,
+    reach,
+)
+
+REJECTIONS = ("collision", "no_contact", "not_antipodal", "no_force_closure", "unreachable")
+"""Names under which `sample_grasps` counts rejected hypotheses, in the order they are tested."""
+COST_TERMS = ("centring", "holding", "contact_area", "from_above", "clearance", "wrist_effort")
+"""The terms of the ranking cost (module docstring)."""
+_UP = np.array([0.0, 0.0, 1.0])
+GRAVITY_M_S2 = 9.81
+_GRIPPER = GripperConfig()
+
+
+@dataclass(frozen=True, kw_only=True)
+class GraspConfig:
+    """Settings of grasp sampling, validity and ranking; the paper gives no values, these were
+    chosen here (see `benchmarks/grasping.py` for what they achieve in simulation)."""
+
+    sample_count: int = 120
+    """Surface points sampled per planning call."""
+    rotations: int = 4
+    """Orientations of the jaws about the normal per sample point, spread over 180 degrees
+    (the gripper is symmetric under a half turn)."""
+    neighbours: int = 20
+    """Nearest points whose normals give a sample's minimal-curvature axis."""
+    collision_margin_m: float = 0.02
+    """Clearance kept between the open gripper and every point: execution error of the arm."""
+    contact_tolerance_m: float = 0.02
+    """Object points within this of the innermost point on a jaw's side form that jaw's patch."""
+    min_patch_points: int = 2
+    """Fewest object points between the jaws on each side for a contact at all."""
+    max_contacts_per_jaw: int = 8
+    """Contacts kept per jaw for the force closure test (farthest point subsampling of the patch)."""
+    friction_cone_edges: int = 6
+    """Edges of the linearised friction cone at each contact."""
+    weight_centring: float = 3.0
+    """Weight of the ``centring`` cost term."""
+    weight_holding: float = 3.0
+    """Weight of the ``holding`` cost term."""
+    holding_radius_m: float = 0.05
+    """Lever arm of the jaws' grip against a twist: the gravity torque the two jaws resist is
+    taken as 2 mu F times this (a contact patch of about 7 cm radius)."""
+    weight_contact_area: float = 0.5
+    """Weight of the ``contact_area`` cost term."""
+    weight_from_above: float = 0.5
+    """Weight of the ``from_above`` cost term."""
+    weight_clearance: float = 0.3
+    """Weight of the ``clearance`` cost term."""
+    weight_wrist_effort: float = 0.3
+    """Weight of the ``wrist_effort`` cost term."""
+    clearance_reference_m: float = 0.3
+    """Obstacles farther than this from the gripper cost nothing."""
+
+    def __post_init__(self) -> None:
+        for name in ("sample_count", "rotations", "neighbours", "min_patch_points", "max_contacts_per_jaw"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise InputError(f"{name} must be a positive integer, got {value!r}")
+        if not (isinstance(self.friction_cone_edges, int) and self.friction_cone_edges >= 3):
+            raise InputError(f"friction_cone_edges must be an integer >= 3, got {self.friction_cone_edges!r}")
+        for name in ("collision_margin_m", "contact_tolerance_m", "weight_centring", "weight_holding", "weight_contact_area",
+                     "weight_from_above", "weight_clearance", "weight_wrist_effort"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be >= 0, got {value!r}")
+        if not (self.clearance_reference_m > 0 and self.holding_radius_m > 0):
+            raise InputError(f"clearance_reference_m and holding_radius_m must be positive, got "
+                             f"{self.clearance_reference_m}, {self.holding_radius_m}")
+
+    def weights(self) -> dict[str, float]:
+        """Weight of each of COST_TERMS."""
+        return {name: getattr(self, f"weight_{name}") for name in COST_TERMS}
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Grasp:
+    """One valid grasp: where the gripper goes, how wide it opens and where it touches."""
+
+    T_world_ee: np.ndarray
+    """(4, 4) EE pose at the end of the approach, jaws open (gripper module docstring)."""
+    opening_m: float
+    """Jaw opening on the approach (inner faces apart)."""
+    width_m: float
+    """Distance between the jaws once closed on the object (its width between the patches)."""
+    contacts_world: np.ndarray
+    """(K, 3) metres, world frame: the contact points used for force closure."""
+    normals_world: np.ndarray
+    """(K, 3) outward unit surface normals of the object at the contacts."""
+    contact_jaw: np.ndarray
+    """(K,) int8: 0 for the jaw at -y, 1 for the jaw at +y."""
+    closure_margin: float
+    """Force closure margin (`force_closure`), > 0: larger is farther from losing it."""
+    cost: float
+    """Weighted ranking cost; lower is better."""
+    cost_terms: dict = field(default_factory=dict)
+    """Each of COST_TERMS, unweighted, in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        T = check_transform(self.T_world_ee, name="T_world_ee").copy()
+        T.flags.writeable = False
+        object.__setattr__(self, "T_world_ee", T)
+        for name in ("contacts_world", "normals_world"):
+            array = np.array(getattr(self, name), dtype=float).reshape(-1, 3)
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
+        jaw = np.array(self.contact_jaw, dtype=np.int8).reshape(-1)
+        if jaw.shape != (len(self.contacts_world),):
+            raise ValueError(f"contact_jaw must be ({len(self.contacts_world)},), got {jaw.shape}")
+        jaw.flags.writeable = False
+        object.__setattr__(self, "contact_jaw", jaw)
+
+    def moved(self, T_new_old: np.ndarray) -> Grasp:
+        """The same grasp on the object moved rigidly by ``T_new_old`` (world to world)."""
+        R, t = T_new_old[:3, :3], T_new_old[:3, 3]
+        return Grasp(T_world_ee=T_new_old @ self.T_world_ee, opening_m=self.opening_m, width_m=self.width_m,
+                     contacts_world=self.contacts_world @ R.T + t, normals_world=self.normals_world @ R.T,
+                     contact_jaw=self.contact_jaw, closure_margin=self.closure_margin, cost=self.cost,
+                     cost_terms=dict(self.cost_terms))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GraspCheck:
+    """The verdict on one grasp hypothesis."""
+
+    ok: bool
+    """Collision-free, in contact, antipodal, force-closed and reachable."""
+    reason: str
+    """"" when ok, else one of REJECTIONS."""
+    grasp: Grasp | None
+    """The grasp when ok (None otherwise)."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GraspSet:
+    """Every valid grasp found by one planning call, best first, with what was rejected and why."""
+
+    grasps: tuple[Grasp, ...]
+    """Valid grasps sorted by cost (best first); empty when none was found."""
+    hypotheses: int
+    """Hypotheses evaluated (sample points x rotations x openings)."""
+    rejected: dict
+    """Count per reason of REJECTIONS."""
+    planning_time_s: float
+    """Wall time of the call."""
+
+    @property
+    def ok(self) -> bool:
+        """At least one valid grasp."""
+        return bool(self.grasps)
+
+    @property
+    def best(self) -> Grasp | None:
+        """The lowest-cost grasp, or None."""
+        return self.grasps[0] if self.grasps else None
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GraspTarget:
+    """What grasps are planned on: the object's points and normals, its centroid and the rest."""
+
+    points_world: np.ndarray
+    """(N, 3) metres, world frame: the object's surface points (a segmented view or a mesh sample)."""
+    normals_world: np.ndarray
+    """(N, 3) outward unit normals at the points."""
+    centroid_world: np.ndarray
+    """(3,) the object's centroid (estimated from a partial view, exact after digitization)."""
+    obstacles_world: np.ndarray
+    """(M, 3) points of everything else near the object: ground, other stones (may be empty)."""
+    mass_kg: float | None = None
+    """Mass if known (exact after digitization, `estimate_mass_kg` before): weighs the ``holding``
+    cost term; None leaves it out."""
+
+    def __post_init__(self) -> None:
+        points = _points(self.points_world, "points_world")
+        if len(points) < 4:
+            raise EmptyInputError(f"points_world must hold at least 4 points, got {len(points)}")
+        normals = _points(self.normals_world, "normals_world")
+        if normals.shape != points.shape:
+            raise InputError(f"normals_world must be {points.shape} like points_world, got {normals.shape}")
+        norms = np.linalg.norm(normals, axis=1, keepdims=True)
+        if not np.all(norms > 0):
+            raise InputError("normals_world must be non-zero")
+        centroid = np.asarray(self.centroid_world, dtype=float).reshape(-1)
+        if centroid.shape != (3,) or not np.all(np.isfinite(centroid)):
+            raise InputError(f"centroid_world must be a finite (3,) point, got {self.centroid_world!r}")
+        obstacles = _points(self.obstacles_world, "obstacles_world")
+        for name, array in (("points_world", points), ("normals_world", normals / norms),
+                            ("centroid_world", centroid), ("obstacles_world", obstacles)):
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
+
+    @property
+    def half_size_m(self) -> float:
+        """Half the largest extent of the points: the scale of the cost terms."""
+        return 0.5 * float(np.max(np.ptp(self.points_world, axis=0)))
+
+
+def _points(array, name: str) -> np.ndarray:
+    array = np.array(array, dtype=float)
+    if array.size == 0:
+        return np.zeros((0, 3))
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise InputError(f"{name} must be (N, 3), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{name} must be finite")
+    return array
+
+
+# --- partial views ---------------------------------------------------------------------------
+def estimate_normals(points: np.ndarray, *, viewpoint: np.ndarray | None = None, neighbours: int = 16) -> np.ndarray:
+    """(N, 3) unit normals of a cloud (N, 3) by local PCA, oriented toward ``viewpoint`` (the
+    sensor that saw the points) or, without one, away from the cloud's mean."""
+    points = _points(points, "points")
+    if len(points) < 3:
+        raise EmptyInputError(f"points must hold at least 3 points, got {len(points)}")
+    k = min(neighbours, len(points))
+    _, index = cKDTree(points).query(points, k=k)
+    local = points[index] - points[index].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    normals = vectors[:, :, 0]
+    reference = (np.asarray(viewpoint, dtype=float) - points) if viewpoint is not None else (points - points.mean(axis=0))
+    flip = np.einsum("ij,ij->i", normals, reference) < 0
+    normals[flip] *= -1
+    return normals
+
+
+def estimate_centroid(points: np.ndarray, *, ground_z_m: float | None = None) -> np.ndarray:
+    """The centroid of a stone seen from one side (before its in-hand scan), (3,) metres.
+
+    A stone lying on the ground hides its underside down to the ground. With ``ground_z_m``, the
+    estimate is the solid under the visible points: (x, y) the centroid of the convex hull of the
+    points and their projections onto the ground (the mean of the points leans toward the sides
+    the sensors saw densely), z midway between the ground and the top of the points (a body
+    symmetric about its mid-height). Without it, the points' mean.
+    """
+    points = _points(points, "points")
+    if len(points) == 0:
+        raise EmptyInputError("points must not be empty")
+    centroid = points.mean(axis=0)
+    if ground_z_m is None:
+        return centroid
+    volume, solid_centroid = _solid_under(points, float(ground_z_m))
+    if volume > 0:
+        centroid[:2] = solid_centroid[:2]
+    centroid[2] = 0.5 * (float(ground_z_m) + float(points[:, 2].max()))
+    return centroid
+
+
+def estimate_mass_kg(points: np.ndarray, *, ground_z_m: float, density_kg_m3: float = 2700.0) -> float:
+    """Mass of the solid under a partial view down to the ground (`estimate_centroid`) at
+    ``density_kg_m3`` (gneiss); an overestimate for stones that bulge over their footprint."""
+    volume, _ = _solid_under(_points(points, "points"), float(ground_z_m))
+    return density_kg_m3 * volume
+
+
+def _solid_under(points: np.ndarray, ground_z_m: float) -> tuple[float, np.ndarray]:
+    """Volume and centroid of the convex hull of ``points`` and their ground projections."""
+    ground = points.copy()
+    ground[:, 2] = ground_z_m
+    solid = np.vstack([points, ground])
+    try:
+        hull = ConvexHull(solid)
+    except QhullError:  # flat or too few points
+        return 0.0, points.mean(axis=0)
+    simplices = solid[hull.simplices]
+    apex = solid[hull.vertices].mean(axis=0)
+    volumes = np.abs(np.einsum("ij,ij->i", simplices[:, 0] - apex,
+                               np.cross(simplices[:, 1] - apex, simplices[:, 2] - apex))) / 6.0
+    total = float(volumes.sum())
+    if not total > 0:
+        return 0.0, points.mean(axis=0)
+    centres = (simplices.sum(axis=1) + apex) / 4.0
+    return total, (volumes[:, None] * centres).sum(axis=0) / total
+
+
+# --- force closure ---------------------------------------------------------------------------
+def force_closure(contacts: np.ndarray, normals: np.ndarray, centroid: np.ndarray, *, friction_coefficient: float,
+                  cone_edges: int = 6, length_m: float | None = None) -> float:
+    """Force closure of point contacts with Coulomb friction about ``centroid``.
+
+    contacts: (K, 3) metres; normals: (K, 3) outward unit surface normals (the jaw pushes along
+    -normal, within the friction cone of half-angle atan(friction_coefficient)); centroid (3,).
+    Returns 0 when the cone edge wrenches do not positively span R^6, else a margin > 0: the
+    smallest, over the twelve unit wrenches +-e_i, of 1 / sum(lam) for the non-negative
+    combination lam of the (unit-normal-force) edge wrenches that makes it (module docstring).
+    """
+    contacts = np.asarray(contacts, dtype=float).reshape(-1, 3)
+    normals = np.asarray(normals, dtype=float).reshape(-1, 3)
+    if len(contacts) != len(normals):
+        raise InputError(f"contacts and normals must have the same length, got {len(contacts)}, {len(normals)}")
+    if len(contacts) < 2:
+        return 0.0
+    centroid = np.asarray(centroid, dtype=float)
+    normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    helper = np.where(np.abs(normals[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = np.cross(normals, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(normals, t1)
+    angles = 2 * np.pi * np.arange(cone_edges) / cone_edges
+    forces = (-normals[:, None, :] + friction_coefficient * (np.cos(angles)[None, :, None] * t1[:, None, :]
+                                                             + np.sin(angles)[None, :, None] * t2[:, None, :]))
+    forces = forces.reshape(-1, 3)
+    arms = np.repeat(contacts - centroid, cone_edges, axis=0)
+    if length_m is None:
+        length_m = max(float(np.max(np.linalg.norm(contacts - centroid, axis=1))), 1e-6)
+    W = np.hstack([forces, np.cross(arms, forces) / length_m]).T  # (6, M)
+    singular = np.linalg.svd(W, compute_uv=False)
+    if singular[-1] < 1e-6 * singular[0]:
+        return 0.0
+    # The twelve unit wrenches +-e_i positively span R^6: W does iff each is a non-negative
+    # combination of its columns (NNLS residual ~0). 1 / sum(lam) is how far the hull of W reaches
+    # along that wrench for the combination found: the margin is the smallest over the twelve.
+    gauge = 0.0
+    for sign in (1.0, -1.0):
+        for axis in range(6):
+            target = np.zeros(6)
+            target[axis] = sign
+            lam, residual = nnls(W, target)
+            if residual > 1e-7:
+                return 0.0
+            gauge = max(gauge, float(lam.sum()))
+    return 1.0 / gauge
+
+
+# --- one hypothesis --------------------------------------------------------------------------
+def evaluate_grasp(T_world_ee: np.ndarray, opening_m: float, target: GraspTarget, *,
+                   gripper: GripperConfig = _GRIPPER, config: GraspConfig = GraspConfig(),
+                   arm: ArmConfig | None = None, T_world_base: np.ndarray | None = None) -> GraspCheck:
+    """Validity and cost of the gripper at ``T_world_ee`` (4, 4), open to ``opening_m``, on
+    ``target``; REJECTIONS in the module docstring's order. ``arm`` None skips the reach test."""
+    T = check_transform(T_world_ee, name="T_world_ee")
+    if not gripper.min_opening_m <= opening_m <= gripper.max_opening_m + 1e-9:
+        raise InputError(f"opening_m must lie in [{gripper.min_opening_m}, {gripper.max_opening_m}], got {opening_m}")
+    R, origin = T[:3, :3], T[:3, 3]
+    object_ee = (target.points_world - origin) @ R
+    obstacles_ee = (target.obstacles_world - origin) @ R
+    return _evaluate(T, opening_m, object_ee, np.arange(len(object_ee)), obstacles_ee, target, gripper, config, arm,
+                     T_world_base)
+
+
+def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_index: np.ndarray,
+              obstacles_ee: np.ndarray, target: GraspTarget, gripper: GripperConfig, config: GraspConfig,
+              arm: ArmConfig | None, T_world_base: np.ndarray | None, *, centre: bool = False) -> GraspCheck:
+    """`evaluate_grasp` on points already in the EE frame; ``object_ee`` are the target's points
+    ``object_index`` (a subset near the gripper), ``obstacles_ee`` the obstacles near it.
+
+    ``centre``: first move the gripper along EE y so that the jaws are equally far from the object
+    on both sides (both touch at once: an asymmetric closure shoves the stone, paper), then check.
+    """
+    if centre:
+        g = gripper
+        region = ((np.abs(object_ee[:, 0]) <= 0.5 * g.jaw_width_m) & (np.abs(object_ee[:, 1]) < 0.5 * opening_m)
+                  & (np.abs(object_ee[:, 2]) <= 0.5 * g.jaw_height_m))
+        if np.count_nonzero(region) >= 2:
+            y = object_ee[region, 1]
+            shift = 0.5 * (float(y.min()) + float(y.max()))
+            if abs(shift) > 1e-3:
+                T = T.copy()
+                T[:3, 3] += shift * T[:3, 1]
+                offset = np.array([0.0, shift, 0.0])
+                object_ee, obstacles_ee = object_ee - offset, obstacles_ee - offset
+    g = gripper
+    margin = config.collision_margin_m
+    centres, half = gripper_boxes(g, opening_m)
+    # Obstacles: none within the margin of a box, none in the volume the jaws sweep when closing.
+    if len(obstacles_ee):
+        bad = np.zeros(len(obstacles_ee), dtype=bool)
+        for box_centre, h in zip(centres, half):
+            bad |= np.all(np.abs(obstacles_ee - box_centre) <= h + margin, axis=1)
+        between = ((np.abs(obstacles_ee[:, 0]) <= 0.5 * g.jaw_width_m) & (np.abs(obstacles_ee[:, 1]) <= 0.5 * opening_m)
+                   & (np.abs(obstacles_ee[:, 2]) <= 0.5 * g.jaw_height_m))
+        if np.any(bad | between):
+            return GraspCheck(ok=False, reason="collision", grasp=None)
+    # The object itself may touch the gripper only through the jaws' closing (never the boxes).
+    inside = np.zeros(len(object_ee), dtype=bool)
+    for box_centre, h in zip(centres, half):
+        inside |= np.all(np.abs(object_ee - box_centre) <= h, axis=1)
+    if np.any(inside):
+        return GraspCheck(ok=False, reason="collision", grasp=None)
+
+    region = ((np.abs(object_ee[:, 0]) <= 0.5 * g.jaw_width_m) & (np.abs(object_ee[:, 1]) < 0.5 * opening_m)
+              & (np.abs(object_ee[:, 2]) <= 0.5 * g.jaw_height_m))
+    index = np.flatnonzero(region)
+    if len(index) < 2 * config.min_patch_points:
+        return GraspCheck(ok=False, reason="no_contact", grasp=None)
+    y = object_ee[index, 1]
+    y_minus, y_plus = float(y.min()), float(y.max())
+    width = y_plus - y_minus
+    if width < g.min_opening_m:
+        return GraspCheck(ok=False, reason="no_contact", grasp=None)
+    tolerance = config.contact_tolerance_m
+    patches = [index[y <= y_minus + tolerance], index[y >= y_plus - tolerance]]
+    if min(len(p) for p in patches) < config.min_patch_points:
+        return GraspCheck(ok=False, reason="no_contact", grasp=None)
+
+    # Antipodal: the surface normal on each jaw's patch within the friction cone of its push.
+    y_axis = T[:3, 1]
+    cos_cone = math.cos(math.atan(g.friction_coefficient))
+    chosen, jaws = [], []
+    for jaw, (patch, sign) in enumerate(zip(patches, (-1.0, 1.0))):
+        facing = patch[sign * (target.normals_world[object_index[patch]] @ y_axis) >= cos_cone]
+        if len(facing) == 0:
+            return GraspCheck(ok=False, reason="not_antipodal", grasp=None)
+        facing = facing[_farthest_points(object_ee[facing][:, [0, 2]], config.max_contacts_per_jaw)]
+        chosen.append(facing)
+        jaws.append(np.full(len(facing), jaw, dtype=np.int8))
+    contacts_index = object_index[np.concatenate(chosen)]
+    contacts = target.points_world[contacts_index]
+    normals = target.normals_world[contacts_index]
+    closure = force_closure(contacts, normals, target.centroid_world, friction_coefficient=g.friction_coefficient,
+                            cone_edges=config.friction_cone_edges, length_m=max(target.half_size_m, 1e-3))
+    if closure <= 0:
+        return GraspCheck(ok=False, reason="no_force_closure", grasp=None)
+    if arm is not None and not reach(T, arm, T_world_base).ok:
+        return GraspCheck(ok=False, reason="unreachable", grasp=None)
+
+    terms = _cost_terms(T, opening_m, object_ee, obstacles_ee, [object_ee[c] for c in chosen], target, g, config, arm)
+    weights = config.weights()
+    cost = float(sum(weights[name] * terms[name] for name in COST_TERMS))
+    grasp = Grasp(T_world_ee=T, opening_m=float(opening_m), width_m=width, contacts_world=contacts,
+                  normals_world=normals, contact_jaw=np.concatenate(jaws), closure_margin=closure, cost=cost,
+                  cost_terms=terms)
+    return GraspCheck(ok=True, reason="", grasp=grasp)
+
+
+def _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, gripper, config, arm) -> dict[str, float]:
+    size = max(target.half_size_m, 1e-3)
+    centroid_ee = (target.centroid_world - T[:3, 3]) @ T[:3, :3]
+    centre = np.mean([p.mean(axis=0) for p in patches_ee], axis=0)
+    offset_m = math.hypot(centroid_ee[0] - centre[0], centroid_ee[2] - centre[2])
+    centring = min(1.0, offset_m / size)
+    holding = 0.0
+    if target.mass_kg is not None:
+        capacity = 2 * gripper.friction_coefficient * gripper.closing_force_n * config.holding_radius_m
+        holding = min(1.0, target.mass_kg * GRAVITY_M_S2 * offset_m / capacity)
+    pad_area = gripper.jaw_width_m * gripper.jaw_height_m
+    areas = [_patch_area(p[:, [0, 2]]) for p in patches_ee]
+    contact_area = 1.0 - min(1.0, min(areas) / (0.25 * pad_area))
+    from_above = 0.5 * (1.0 - float(T[:3, 2] @ _UP))
+    clearance = 1.0 - min(1.0, gripper_clearance(obstacles_ee, gripper, opening_m) / config.clearance_reference_m)
+    wrist_offset = (arm or ArmConfig()).wrist_offset_m
+    wrist = T[:3, 3] + wrist_offset * T[:3, 2]
+    offset = float(np.linalg.norm((target.centroid_world - wrist)[:2]))
+    wrist_effort = min(1.0, offset / (wrist_offset + size))
+    return {"centring": centring, "holding": holding, "contact_area": contact_area, "from_above": from_above, "clearance": clearance,
+            "wrist_effort": wrist_effort}
+
+
+def _patch_area(points_2d: np.ndarray) -> float:
+    if len(points_2d) < 3:
+        return 0.0
+    try:
+        return float(ConvexHull(points_2d).volume)
+    except QhullError:
+        return 0.0
+
+
+def _farthest_points(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices of up to ``count`` points spread by farthest point sampling (first: the first)."""
+    if len(points) <= count:
+        return np.arange(len(points))
+    chosen = [0]
+    distance = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(count - 1):
+        nxt = int(np.argmax(distance))
+        chosen.append(nxt)
+        distance = np.minimum(distance, np.linalg.norm(points - points[nxt], axis=1))
+    return np.array(chosen)
+
+
+# --- sampling --------------------------------------------------------------------------------
+def grasp_frames(target: GraspTarget, sample_index: np.ndarray, *, config: GraspConfig = GraspConfig()) -> np.ndarray:
+    """(S, R, 3, 3) EE rotations per sample point and jaw rotation: z along the outward normal,
+    x along the minimal-curvature axis turned by k * 180 / R degrees about z, y = z cross x."""
+    points, normals = target.points_world, target.normals_world
+    k = min(config.neighbours, len(points))
+    _, neighbours = cKDTree(points).query(points[sample_index], k=k)
+    neighbour_normals = normals[neighbours]
+    scatter = np.einsum("ski,skj->sij", neighbour_normals, neighbour_normals)
+    _, vectors = np.linalg.eigh(scatter)
+    z = normals[sample_index]
+    axis = vectors[:, :, 0]
+    axis = axis - np.einsum("si,si->s", axis, z)[:, None] * z
+    norm = np.linalg.norm(axis, axis=1)
+    fallback = np.cross(z, np.where(np.abs(z[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+    axis = np.where(norm[:, None] > 1e-6, axis, fallback)
+    x0 = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    y0 = np.cross(z, x0)
+    frames = np.empty((len(sample_index), config.rotations, 3, 3))
+    for r in range(config.rotations):
+        angle = np.pi * r / config.rotations
+        x = np.cos(angle) * x0 + np.sin(angle) * y0
+        y = np.cross(z, x)
+        frames[:, r] = np.stack([x, y, z], axis=2)
+    return frames
+
+
+def descend(points_local: np.ndarray, gripper: GripperConfig, opening_m: float, *, margin_m: float) -> float:
+    """How far above the sample point the EE origin stops when the gripper, open to
+    ``opening_m``, descends along -z onto the points (N, 3, in the EE orientation with the sample
+    point as origin): the largest height at which the palm or a jaw comes within ``margin_m`` of
+    a point under its footprint (-inf when no point is under any footprint)."""
+    g = gripper
+    x, y, z = points_local[:, 0], points_local[:, 1], points_local[:, 2]
+    jaw_offset = 0.5 * (opening_m + g.jaw_thickness_m)
+    in_jaw = (np.abs(x) <= 0.5 * g.jaw_width_m + margin_m) & (
+        np.abs(np.abs(y) - jaw_offset) <= 0.5 * g.jaw_thickness_m + margin_m)
+    in_palm = (np.abs(x) <= 0.5 * g.palm_width_m + margin_m) & (np.abs(y) <= 0.5 * opening_m + g.jaw_thickness_m + margin_m)
+    stops = np.concatenate([z[in_jaw] + 0.5 * g.jaw_height_m, z[in_palm] - 0.5 * g.jaw_height_m])
+    # just past the margin, so that the collision test (within the margin) passes at the stop
+    return float(stops.max()) + margin_m * (1 + 1e-6) + 1e-9 if len(stops) else -math.inf
+
+
+def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: GripperConfig = _GRIPPER,
+                  config: GraspConfig = GraspConfig(), arm: ArmConfig | None = None,
+                  T_world_base: np.ndarray | None = None, keep: int | None = None,
+                  candidates: np.ndarray | None = None) -> GraspSet:
+    """Valid grasps on ``target``, ranked (module docstring); ``keep`` caps how many come back;
+    ``candidates`` (indices into the target's points) restricts where sample points may lie."""
+    start = time.perf_counter()
+    pool = np.arange(len(target.points_world)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    count = min(config.sample_count, len(pool))
+    sample_index = rng.choice(pool, size=count, replace=False)
+    frames = grasp_frames(target, sample_index, config=config)
+    everything = np.vstack([target.points_world, target.obstacles_world])
+    tree = cKDTree(everything)
+    n_object = len(target.points_world)
+    reach_radius = math.hypot(0.5 * gripper.max_opening_m + gripper.jaw_thickness_m,
+                              gripper.jaw_height_m + gripper.palm_height_m, 0.5 * max(gripper.palm_width_m,
+                                                                                       gripper.jaw_width_m))
+    half_x = 0.5 * max(gripper.palm_width_m, gripper.jaw_width_m) + config.collision_margin_m + 1e-6
+    half_y = 0.5 * gripper.max_opening_m + gripper.jaw_thickness_m + config.collision_margin_m + 1e-6
+    rejected = {name: 0 for name in REJECTIONS}
+    grasps: list[Grasp] = []
+    hypotheses = 0
+    for s, point_index in enumerate(sample_index):
+        point = target.points_world[point_index]
+        near = np.asarray(tree.query_ball_point(point, 2 * reach_radius + config.collision_margin_m), dtype=np.int64)
+        is_object = near < n_object
+        for r in range(config.rotations):
+            R = frames[s, r]
+            local = (everything[near] - point) @ R
+            # only points within the gripper's widest footprint can touch it
+            footprint = ((np.abs(local[:, 0]) <= half_x) & (np.abs(local[:, 1]) <= half_y))
+            local, local_object, local_near = local[footprint], is_object[footprint], near[footprint]
+            for opening in gripper.openings_m():
+                hypotheses += 1
+                height = descend(local, gripper, float(opening), margin_m=config.collision_margin_m)
+                shift = np.array([0.0, 0.0, height])
+                T = np.eye(4)
+                T[:3, :3] = R
+                T[:3, 3] = point + R @ shift
+                check = _evaluate(T, float(opening), local[local_object] - shift, local_near[local_object],
+                                  local[~local_object] - shift, target, gripper, config, arm, T_world_base,
+                                  centre=True)
+                if check.ok:
+                    grasps.append(check.grasp)
+                else:
+                    rejected[check.reason] += 1
+    grasps.sort(key=lambda grasp: grasp.cost)
+    if keep is not None:
+        grasps = grasps[:keep]
+    return GraspSet(grasps=tuple(grasps), hypotheses=hypotheses, rejected=rejected,
+                    planning_time_s=time.perf_counter() - start)
+
+
+def plan_segment_grasps(points_world: np.ndarray, obstacles_world: np.ndarray, *, rng: np.random.Generator,
+                        viewpoint: np.ndarray | None = None, normals_world: np.ndarray | None = None,
+                        ground_z_m: float | None = None, centroid_world: np.ndarray | None = None,
+                        mass_kg: float | None = None, gripper: GripperConfig = _GRIPPER,
+                        config: GraspConfig = GraspConfig(), arm: ArmConfig | None = None,
+                        T_world_base: np.ndarray | None = None, keep: int | None = None) -> GraspSet:
+    """Grasps on a segmented stone instance before its scan (paper, Fig. 6G): the one call for a
+    cloud from perception. points_world (N, 3) the segment, obstacles_world (M, 3) the rest of the
+    map near it (ground, other stones); normals from `estimate_normals` toward ``viewpoint`` unless
+    given; the centroid and mass from `estimate_centroid` and `estimate_mass_kg` with ``ground_z_m`` (default: the lowest obstacle
+    point within the segment's footprint, else the segment's lowest point) unless ``centroid_world``
+    (3,) and ``mass_kg`` are given (known stones). A failed execution is
+    retried by calling again with the cloud as it is then (a fresh plan)."""
+    points = _points(points_world, "points_world")
+    obstacles = _points(obstacles_world, "obstacles_world")
+    if len(points) < 4:
+        raise EmptyInputError(f"points_world must hold at least 4 points, got {len(points)}")
+    normals = estimate_normals(points, viewpoint=viewpoint) if normals_world is None else normals_world
+    if ground_z_m is None:
+        lower, upper = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+        under = obstacles[np.all((obstacles[:, :2] >= lower) & (obstacles[:, :2] <= upper), axis=1)] if len(obstacles) else obstacles
+        ground_z_m = float(under[:, 2].min()) if len(under) else float(points[:, 2].min())
+    if centroid_world is None:
+        centroid_world = estimate_centroid(points, ground_z_m=ground_z_m)
+    if mass_kg is None:
+        mass_kg = estimate_mass_kg(points, ground_z_m=ground_z_m)
+    target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid_world,
+                         obstacles_world=obstacles, mass_kg=mass_kg)
+    return sample_grasps(target, rng=rng, gripper=gripper, config=config, arm=arm, T_world_base=T_world_base, keep=keep)
+
+
+def grasp_distance(T_stone_ee_a: np.ndarray, T_stone_ee_b: np.ndarray, *, length_m: float = 0.5) -> float:
+    """Distance between two grasps in the stone frame: EE origins apart over ``length_m`` plus the
+    rotation between them in radians, the gripper's half turn about z counted as the same grasp."""
+    position = float(np.linalg.norm(T_stone_ee_a[:3, 3] - T_stone_ee_b[:3, 3])) / length_m
+    R = T_stone_ee_a[:3, :3].T @ T_stone_ee_b[:3, :3]
+    half_turn = np.diag([-1.0, -1.0, 1.0])
+    angle = min(rotation_angle(R), rotation_angle(R @ half_turn))
+    return position + angle
+
+
+__all__ = [
+    "COST_TERMS",
+    "REJECTIONS",
+    "Grasp",
+    "GraspCheck",
+    "GraspConfig",
+    "GraspSet",
+    "GraspTarget",
+    "descend",
+    "estimate_centroid",
+    "estimate_normals",
+    "evaluate_grasp",
+    "force_closure",
+    "grasp_distance",
+    "grasp_frames",
+    "plan_segment_grasps",
+    "sample_grasps",
+]

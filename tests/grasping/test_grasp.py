@@ -1,0 +1,190 @@
+"""Truths of grasp sampling: boxes are held across opposite faces, never across an edge pair;
+no grasp reaches into the ground; force closure of point contacts; partial-view estimates."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from drystone.errors import InputError
+from drystone.geometry.sampling import sample_surface
+from drystone.geometry.transforms import make_transform, rotation_about_axis
+from drystone.grasping.grasp import (
+    GraspConfig,
+    GraspTarget,
+    descend,
+    estimate_centroid,
+    estimate_normals,
+    evaluate_grasp,
+    force_closure,
+    grasp_distance,
+    plan_segment_grasps,
+    sample_grasps,
+)
+from drystone.grasping.gripper import GripperConfig, gripper_boxes
+
+SIZE = np.array([0.8, 0.5, 0.4])  # a box lying on flat ground at z = 0
+MU = GripperConfig().friction_coefficient
+
+
+def box_target(rng, *, ground=True) -> GraspTarget:
+    mesh = trimesh.creation.box(SIZE)
+    mesh.apply_translation([0.0, 0.0, 0.5 * SIZE[2]])
+    points, normals, _ = sample_surface(mesh.vertices, mesh.faces, 3000, rng=rng)
+    xs = np.arange(-1.5, 1.5, 0.04)
+    grid = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)
+    obstacles = np.column_stack([grid, np.zeros(len(grid))]) if ground else np.zeros((0, 3))
+    return GraspTarget(points_world=points, normals_world=normals, centroid_world=[0.0, 0.0, 0.5 * SIZE[2]],
+                       obstacles_world=obstacles)
+
+
+@pytest.fixture(scope="module")
+def box_grasps():
+    rng = np.random.default_rng(3)
+    target = box_target(rng)
+    return target, sample_grasps(target, rng=rng, config=GraspConfig(sample_count=60))
+
+
+def test_a_box_is_grasped_across_opposite_faces(box_grasps):
+    target, found = box_grasps
+    assert found.ok and len(found.grasps) >= 5
+    cone = math.cos(math.atan(MU))
+    for grasp in found.grasps:
+        closing = grasp.T_world_ee[:3, 1]
+        face_axis = int(np.argmax(np.abs(closing)))
+        assert abs(closing[face_axis]) >= cone  # the jaws push within the friction cone of a face normal
+        # every contact lies on one of the two faces normal to that axis, one face per jaw
+        coordinate = grasp.contacts_world[:, face_axis] - target.centroid_world[face_axis]
+        assert np.allclose(np.abs(coordinate), 0.5 * SIZE[face_axis], atol=1e-6)
+        assert set(np.sign(coordinate[grasp.contact_jaw == 0])) != set(np.sign(coordinate[grasp.contact_jaw == 1]))
+        assert grasp.width_m == pytest.approx(SIZE[face_axis], abs=0.01)
+    costs = [grasp.cost for grasp in found.grasps]
+    assert costs == sorted(costs)
+
+
+def test_the_best_box_grasp_comes_from_above_near_the_centroid(box_grasps):
+    _, found = box_grasps
+    best = found.best
+    assert best.T_world_ee[2, 2] > 0.95
+    half_size = 0.5 * SIZE.max()
+    assert best.cost_terms["centring"] * half_size < 0.15  # closing line within 15 cm of the centroid
+
+
+def test_no_sampled_grasp_reaches_into_the_ground(box_grasps):
+    _, found = box_grasps
+    margin = GraspConfig().collision_margin_m
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    for grasp in found.grasps:
+        centres, half = gripper_boxes(GripperConfig(), grasp.opening_m)
+        for centre, h in zip(centres, half):
+            corners = (centre + signs * h) @ grasp.T_world_ee[:3, :3].T + grasp.T_world_ee[:3, 3]
+            assert corners[:, 2].min() >= margin - 1e-6
+
+
+def test_a_pinch_across_an_edge_pair_fails_force_closure(rng):
+    target = box_target(rng)
+    # jaws closing along the diagonal of the box's footprint touch two opposite vertical edges,
+    # whose faces are 58 deg off the closing line: outside a friction cone of atan(0.6) = 31 deg
+    diagonal = math.atan2(SIZE[1], SIZE[0])
+    R = rotation_about_axis([0.0, 0.0, 1.0], diagonal - math.pi / 2)  # EE y along the diagonal
+    T = make_transform(R, [0.0, 0.0, SIZE[2] - 0.5 * GripperConfig().jaw_height_m + 0.03])
+    check = evaluate_grasp(T, 1.2, target)
+    assert not check.ok and check.reason == "not_antipodal"
+    # the same gripper turned to close across the long faces holds
+    across = evaluate_grasp(make_transform(rotation_about_axis([0.0, 0.0, 1.0], math.pi / 2), T[:3, 3]), 1.2, target)
+    assert across.ok and across.grasp.width_m == pytest.approx(SIZE[0], abs=0.01)
+
+
+def test_a_grasp_that_collides_with_the_ground_is_rejected(rng):
+    target = box_target(rng)
+    gripper = GripperConfig()
+    # across the short width from above, jaw tips level with the ground: within the margin
+    T = make_transform(None, [0.0, 0.0, 0.5 * gripper.jaw_height_m + 0.005])
+    assert evaluate_grasp(T, 0.7, target).reason == "collision"
+    # the same grasp 5 cm higher is clear of the ground and valid
+    T[2, 3] += 0.05
+    assert evaluate_grasp(T, 0.7, target).ok
+    # without the ground nothing is in the way
+    assert evaluate_grasp(make_transform(None, [0.0, 0.0, 0.205]), 0.7, box_target(rng, ground=False)).ok
+
+
+def test_two_point_contacts_cannot_resist_a_twist_about_their_line_but_patches_can():
+    centroid = np.zeros(3)
+    points = np.array([[0.0, -0.25, 0.0], [0.0, 0.25, 0.0]])
+    normals = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    assert force_closure(points, normals, centroid, friction_coefficient=MU) == 0.0
+    square = np.array([[x, 0.0, z] for x in (-0.1, 0.1) for z in (-0.1, 0.1)])
+    patches = np.vstack([square + [0.0, -0.25, 0.0], square + [0.0, 0.25, 0.0]])
+    patch_normals = np.repeat(normals, 4, axis=0)
+    assert force_closure(patches, patch_normals, centroid, friction_coefficient=MU) > 0.0
+    # without friction, parallel jaws cannot hold anything against a sideways push
+    assert force_closure(patches, patch_normals, centroid, friction_coefficient=0.0) == 0.0
+
+
+def test_the_descent_stops_with_the_palm_one_margin_above_a_flat_top():
+    gripper = GripperConfig()
+    xs = np.linspace(-1.0, 1.0, 41)
+    plane = np.column_stack([np.repeat(xs, 41), np.tile(xs, 41), np.zeros(41 * 41)])
+    # the jaws (open 0.6) land on the plane first: EE origin half a jaw height plus the margin above it
+    assert descend(plane, gripper, 0.6, margin_m=0.02) == pytest.approx(0.5 * gripper.jaw_height_m + 0.02, abs=1e-6)
+    # a 0.3 m wide strip fits between the jaws: the palm lands on it
+    strip = plane[np.abs(plane[:, 1]) <= 0.15]
+    assert descend(strip, gripper, 0.6, margin_m=0.02) == pytest.approx(-0.5 * gripper.jaw_height_m + 0.02, abs=1e-6)
+
+
+def test_partial_view_centroid_and_normals(rng):
+    radius = 0.5
+    direction = rng.normal(size=(4000, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    top = direction[direction[:, 2] > 0]  # the upper half of a sphere resting on z = 0
+    points = radius * top + [1.0, 2.0, radius]
+    centroid = estimate_centroid(points, ground_z_m=0.0)
+    assert centroid == pytest.approx([1.0, 2.0, radius], abs=0.02)
+    normals = estimate_normals(points, viewpoint=[1.0, 2.0, 10.0])
+    assert np.median(np.einsum("ij,ij->i", normals, top)) > 0.99  # outward, like the sphere's own
+
+
+def test_grasp_distance_counts_the_half_turn_as_the_same_grasp():
+    T = make_transform(None, [0.1, 0.0, 0.3])
+    turned = T.copy()
+    turned[:3, :3] = rotation_about_axis([0.0, 0.0, 1.0], math.pi)
+    assert grasp_distance(T, turned) == pytest.approx(0.0, abs=1e-9)
+    quarter = T.copy()
+    quarter[:3, :3] = rotation_about_axis([0.0, 0.0, 1.0], math.pi / 2)
+    assert grasp_distance(T, quarter) == pytest.approx(math.pi / 2)
+
+
+def test_a_target_with_mismatched_normals_is_an_input_error():
+    with pytest.raises(InputError, match="normals_world"):
+        GraspTarget(points_world=np.zeros((5, 3)), normals_world=np.ones((4, 3)), centroid_world=np.zeros(3),
+                    obstacles_world=np.zeros((0, 3)))
+
+
+def test_a_segment_needs_both_sides_seen_and_is_then_grasped_from_above(rng):
+    target = box_target(rng)
+    normals = target.normals_world
+    # one LiDAR view from (+x, +y, up) sees the top and two sides: no face has its opposite seen,
+    # so no pair of jaw contacts is antipodal and no grasp is planned on guesswork
+    one_view = (normals[:, 2] > 0.9) | (normals[:, 0] > 0.9) | (normals[:, 1] > 0.9)
+    found = plan_segment_grasps(target.points_world[one_view], target.obstacles_world, rng=rng,
+                                viewpoint=[4.0, 4.0, 3.0], config=GraspConfig(sample_count=60))
+    assert not found.ok and found.rejected["no_contact"] + found.rejected["not_antipodal"] > 0
+    # a second view from the opposite side completes the sides (the bottom stays unseen)
+    two_views = normals[:, 2] > -0.9
+    found = plan_segment_grasps(target.points_world[two_views], target.obstacles_world, rng=rng,
+                                normals_world=normals[two_views], config=GraspConfig(sample_count=60))
+    assert found.ok and found.best.T_world_ee[2, 2] > 0.9
+    # the centroid was estimated from the ground up, so the best grasp is centred on the true one
+    assert found.best.cost_terms["centring"] * 0.5 * SIZE.max() < 0.15
+
+
+def test_the_centroid_estimate_is_not_pulled_toward_a_densely_seen_side(rng):
+    # the top of a box at (0, 0) seen sparsely, its +x side seen densely (a sensor close to it)
+    top = np.column_stack([rng.uniform(-0.4, 0.4, 300), rng.uniform(-0.25, 0.25, 300), np.full(300, 0.4)])
+    side = np.column_stack([np.full(3000, 0.4), rng.uniform(-0.25, 0.25, 3000), rng.uniform(0.0, 0.4, 3000)])
+    points = np.vstack([top, side])
+    assert points.mean(axis=0)[0] > 0.3  # the plain mean leans toward the dense side
+    assert estimate_centroid(points, ground_z_m=0.0) == pytest.approx([0.0, 0.0, 0.2], abs=0.01)
