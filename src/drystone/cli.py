@@ -78,9 +78,9 @@ def _load_digitize_config(path):
     return load_config(DigitizeConfig, path)
 
 
-DEMO = {"wall": "demo", "stones": 40, "size_range": (0.45, 0.7), "inventory_min": 20, "inventory_max": 24,
+DEMO = {"wall": "demo", "stones": 36, "size_range": (0.4, 0.65), "inventory_min": 20, "inventory_max": 24,
         "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0}
-"""The main job's embedded defaults: a 3 m x 1 m wall from 40 site stones, in under 10 minutes on 2 cores."""
+"""The main job's embedded defaults: a 2 m x 0.8 m wall from 36 site stones, in under 10 minutes on 2 cores."""
 
 
 def _build_progress(console):
@@ -207,6 +207,26 @@ def cmd_report(args: argparse.Namespace) -> int:
         paths = assess_and_report(database, build_id, args.out, parts=ConvexPartsCache(_cache_directory(args.db) / "convex"),
                                   probe=not args.no_probe)
     _console().print(f"build {build_id}: wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def cmd_classifier(args: argparse.Namespace) -> int:
+    from drystone.planning import training
+
+    console = _console()
+    if args.classifier == "dataset":
+        with _progress() as bar:
+            task = bar.add_task("walls", total=args.walls)
+            training.generate_dataset(
+                args.dir, config=training.DatasetConfig(walls=args.walls, seed=args.seed), parts_directory=args.parts,
+                progress=lambda done, total, k: bar.update(task, completed=done, description=f"walls ({k} candidates)"))
+        return 0
+    if args.classifier == "train":
+        train, test = training.train_from_directory(args.dir, args.out, labels_csv=args.labels,
+                                                    config=training.TrainingConfig(epochs=args.epochs))
+        console.print(f"train: {train.summary()}\ntest (held-out walls): {test.summary()}")
+        return 0
+    console.print(training.evaluate_from_directory(args.dir, model=args.model, labels_csv=args.labels).summary())
     return 0
 
 
@@ -573,9 +593,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="meshes of real stones to lie on the site instead of generated ones")
             p.add_argument("--units", default=None, help="units of the imported meshes (m, cm, mm, ...)")
             p.add_argument("--scale", type=float, default=1.0, help="scale of the imported meshes (e.g. 5 for hand-sized scans)")
-        p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 40)")
+        p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 36)")
         p.add_argument("--size-range", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
-                       help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.45 0.7)")
+                       help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.4 0.65)")
         p.add_argument("--inventory-min", type=int, default=None, help="inventory topped up to this before each iteration (20)")
         p.add_argument("--inventory-max", type=int, default=None, help="and to this when the planner finds nothing (40)")
         p.add_argument("--seed", type=int, default=0)
@@ -595,12 +615,30 @@ def build_parser() -> argparse.ArgumentParser:
         return p
 
     run = with_build(commands.add_parser(
-        "run", help="the main job on its embedded defaults: build a 3 m x 1 m wall in simulation, with its report"),
+        "run", help="the main job on its embedded defaults: build a 2 m x 0.8 m wall in simulation, with its report"),
         main_job=True)
     run.set_defaults(func=cmd_run)
     build_command = with_build(commands.add_parser("build", help="build a wall in simulation, closed loop (resumable)"),
                        main_job=False)
     build_command.set_defaults(func=cmd_build)
+    classifier = commands.add_parser("classifier", help="the placeability classifier: dataset, train, evaluate") \
+        .add_subparsers(dest="classifier", required=True)
+    dataset = classifier.add_parser("dataset", help="generate walls and label their stable candidates (resumable)")
+    dataset.add_argument("dir")
+    dataset.add_argument("--walls", type=int, default=40)
+    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--parts", default=None, help="folder to keep convex decompositions in")
+    train = classifier.add_parser("train", help="train on every wall but the held-out ones")
+    train.add_argument("dir")
+    train.add_argument("--out", required=True, help="the model file to write")
+    train.add_argument("--labels", help="CSV of candidate_id,0|1: your own labels")
+    train.add_argument("--epochs", type=int, default=16)
+    evaluate = classifier.add_parser("evaluate", help="accuracy, precision and recall of a model")
+    evaluate.add_argument("dir")
+    evaluate.add_argument("--model", help="model file (default: the shipped one)")
+    evaluate.add_argument("--labels", help="CSV of candidate_id,0|1: your own labels")
+    for sub in (dataset, train, evaluate):
+        sub.set_defaults(func=cmd_classifier)
     view = with_db(commands.add_parser("view", help="web viewer of the twin: wall, candidates, inventory, history, terrain"))
     view.add_argument("--terrain", metavar="DIR", help="folder of height maps (drystone excavate --out; survey/design maps too)")
     view.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
