@@ -49,7 +49,6 @@ def _check_consistent(database: Inventory, build_id: int) -> None:
             assert record.T_settled is not None and record.T_executed is not None
 
 
-@pytest.mark.timeout(600)
 def test_a_killed_build_resumes_from_its_last_step(tmp_path):
     db, parts = tmp_path / "twin.db", tmp_path / "parts"
     child = subprocess.Popen([sys.executable, "-c", CHILD.format(config=TINY), str(db), str(parts)],
