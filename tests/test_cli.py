@@ -117,3 +117,21 @@ def test_wall_build_and_seed_planning(tmp_path, capsys):
 def test_plan_without_a_wall_is_a_clear_error(tmp_path, capsys):
     assert main(["plan", "--db", str(tmp_path / "none.db")]) == 2
     assert "--wall" in capsys.readouterr().err
+
+
+def test_build_then_report_and_probe(tmp_path, capsys):
+    db, out = str(tmp_path / "twin.db"), tmp_path / "report"
+    args = ["build", "--wall", "demo", "--stones", "5", "--size-range", "0.3", "0.45", "--inventory-min", "4",
+            "--inventory-max", "5", "--seeds", "300", "--top", "60", "--passes", "1", "--perfect-scan", "--max-iterations", "1",
+            "--workers", "1", "--db", db, "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "build 1 running" in printed and "planner iteration 0" in printed
+    report = json.loads((out / "report.json").read_text())
+    assert report["run"]["build_id"] == 1 and report["metrics"]["stones_placed"] >= 1
+    assert report["probing"]["rest_check"]["at_rest"] is True
+    assert (out / "report.html").is_file() and (out / "wall.glb").is_file()
+    assert main(["probe", "--db", db, "--directions", "4"]) == 0
+    assert "probed" in capsys.readouterr().out
+    with Inventory(db) as inventory:
+        assert [e.kind for e in inventory.events(1)].count("probe") >= 2  # one from the report, one from probe
