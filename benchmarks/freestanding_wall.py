@@ -87,15 +87,15 @@ def main() -> None:
         ("stones not at rest at the end (of those in the wall)", f"{len(report['probing']['not_at_rest'])} of {rest['stones']}", 0),
         ("void ratio inside the design, %", round(100 * metrics["void_ratio_below_height"], 1), 42.2),
         ("median position error planned vs refined, m", round(errors["position_median_m"], 3), 0.108),
-        ("mean pose error (m, sin)", f"({errors['position_mean_m']:.3f} +- {errors['position_std_m']:.3f}, "
-                                     f"{errors['orientation_mean']:.3f} +- {errors['orientation_std']:.3f})",
+        ("mean pose error (m, sin)", (f"({errors['position_mean_m']:.3f} +- {errors['position_std_m']:.3f}, "
+                                      f"{errors['orientation_mean']:.3f} +- {errors['orientation_std']:.3f})"),
          "(0.128 +- 0.088, 0.218 +- 0.172)"),
         ("stones taken out (fell / settled badly)", metrics["stones_removed"], "6 and ~25"),
         ("compute per placed stone, min (goal < 1)", round(compute / 60 / placed, 2), "~1.2 (4.8 min / ~4)"),
     ]
     print(f"\n{'figure':48s} {'drystone':>34s} {'paper':>34s}")
     for name, ours, paper in rows:
-        print(f"{name:48s} {str(ours):>34s} {str(paper):>34s}")
+        print(f"{name:48s} {ours!s:>34s} {paper!s:>34s}")
     print(f"\nreport: {paths['html']}")
 
 

@@ -153,7 +153,7 @@ def make_box_stone(
     )
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def make_stone() -> Callable[..., Stone]:
     """The factory `make_box_stone`, for tests that need several stones."""
     return make_box_stone

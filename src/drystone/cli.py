@@ -35,7 +35,13 @@ def _console():
 
 
 def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     console=_console(), transient=False)
@@ -119,9 +125,9 @@ def _build_progress(console):
 def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int:
     from drystone.construction.assessment import assess_and_report
     from drystone.construction.loop import BuildConfig, build_wall, resume_build
-    from drystone.sim.execution import ExecutionErrorConfig
     from drystone.planning.physics_check import ConvexPartsCache
     from drystone.planning.wall import example_design, load_wall_design
+    from drystone.sim.execution import ExecutionErrorConfig
     from drystone.twin.database import Inventory
 
     console = _console()
@@ -455,7 +461,11 @@ def cmd_plan_register(args: argparse.Namespace) -> int:
     import time
 
     from drystone.planning.outputs import write_candidates
-    from drystone.planning.physics_check import ConvexPartsCache, physics_world, register_and_check
+    from drystone.planning.physics_check import (
+        ConvexPartsCache,
+        physics_world,
+        register_and_check,
+    )
     from drystone.planning.registration import search_space
     from drystone.planning.rim import find_rim
     from drystone.planning.seeding import SeedingConfig, seed_candidates

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
 
 from drystone.construction.metrics import (
     design_height_m,
@@ -18,45 +17,15 @@ from drystone.construction.metrics import (
     wall_metrics,
     wall_profile,
 )
-from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.errors import InputError
-from drystone.geometry.distance_field import distance_field_from_mesh
 from drystone.geometry.transforms import make_transform, rotation_about_axis
 from drystone.planning.wall import WallDesign, example_wall, wall_from_design
 from drystone.stones.record import (
-    Edges,
-    FormDescriptors,
-    MassProperties,
-    MetaFaces,
     Stone,
 )
+from drystone.twin.records import EventRecord, PlacementRecord
 
 DENSITY = 2650.0
-
-
-def box_stone(stone_id: str, extents_m: tuple[float, float, float]) -> Stone:
-    """A box stone centred at the origin (exact box mass properties; no edges)."""
-    box = trimesh.creation.box(extents=extents_m)
-    a, b, c = sorted(extents_m, reverse=True)
-    volume = a * b * c
-    normals = np.asarray(box.face_normals)
-    axis = np.argmax(np.abs(normals), axis=1)
-    labels = 2 * axis + (normals[np.arange(len(normals)), axis] > 0)
-    region_normals = np.zeros((6, 3))
-    region_normals[np.arange(6), np.arange(6) // 2] = np.where(np.arange(6) % 2, 1.0, -1.0)
-    return Stone(
-        id=stone_id, vertices=box.vertices, faces=box.faces, low_vertices=box.vertices, low_faces=box.faces,
-        mass=MassProperties(volume_m3=volume, density_kg_m3=DENSITY, mass_kg=volume * DENSITY, centroid=np.zeros(3),
-                            inertia_kg_m2=np.eye(3), surface_area_m2=float(box.area)),
-        meta_faces=MetaFaces(face_labels=labels, normals=region_normals, areas_m2=np.ones(6), centroids=np.zeros((6, 3)),
-                             errors=np.zeros(6), adjacency=(np.arange(6)[:, None] // 2) != (np.arange(6)[None, :] // 2)),
-        edges=Edges(region_pairs=np.zeros((0, 2)), midpoints=np.zeros((0, 3)), directions=np.zeros((0, 3)), lengths_m=np.zeros(0),
-                    T_stone_edge=np.zeros((0, 2, 4, 4)), fpfh=np.zeros((0, 33))),
-        form=FormDescriptors(dimensions_m=np.array([a, b, c]), zingg_class="equant", sphericity=0.8, flatness=c / b,
-                             elongation=b / a, rectangularity=1.0, convexity=1.0, stackability=1.0),
-        distance_field=distance_field_from_mesh(box.vertices, box.faces, margin_m=0.05, max_nodes_per_axis=8),
-        T_source_stone=np.eye(4),
-    )
 
 
 @pytest.fixture(scope="module")
@@ -80,33 +49,33 @@ def world_mesh(stone: Stone, T: np.ndarray):
     return stone.vertices @ T[:3, :3].T + T[:3, 3], stone.faces
 
 
-def test_box_design_half_filled_by_one_box_has_void_ratio_one_half(box_wall):
-    stone = box_stone("half", (1.0, 1.0, 1.0))
+def test_box_design_half_filled_by_one_box_has_void_ratio_one_half(box_wall, make_stone):
+    stone = make_stone("half", extents_m=(1.0, 1.0, 1.0), n_edges=0)
     assert void_ratio(box_wall, [world_mesh(stone, at(0.5, 0.0, 0.5))]) == pytest.approx(0.5, abs=0.005)
     assert void_ratio(box_wall, []) == 1.0
 
 
-def test_tilted_box_void_ratio_matches_its_volume_within_sampling_tolerance(box_wall):
-    stone = box_stone("tilted", (0.8, 0.7, 0.6))
+def test_tilted_box_void_ratio_matches_its_volume_within_sampling_tolerance(box_wall, make_stone):
+    stone = make_stone("tilted", extents_m=(0.8, 0.7, 0.6), n_edges=0)
     T = at(1.0, 0.0, 0.5, yaw_rad=0.4, axis=(0.3, 0.5, 1.0))  # fully inside M_b, not grid-aligned
     expected = 1.0 - 0.8 * 0.7 * 0.6 / 2.0
     assert void_ratio(box_wall, [world_mesh(stone, T)], cell_m=0.05) == pytest.approx(expected, abs=0.005)
 
 
-def test_stone_protruding_beyond_the_design_counts_only_inside(box_wall):
-    stone = box_stone("out", (1.0, 1.0, 1.0))
+def test_stone_protruding_beyond_the_design_counts_only_inside(box_wall, make_stone):
+    stone = make_stone("out", extents_m=(1.0, 1.0, 1.0), n_edges=0)
     # Half of this cube sticks out beyond the +y face: only 0.5 m^3 of its 1 m^3 is inside M_b.
     assert void_ratio(box_wall, [world_mesh(stone, at(0.5, 0.5, 0.5))]) == pytest.approx(0.75, abs=0.005)
 
 
-def test_interpenetrating_stones_are_not_counted_twice(box_wall):
-    stone = box_stone("a", (1.0, 1.0, 1.0))
+def test_interpenetrating_stones_are_not_counted_twice(box_wall, make_stone):
+    stone = make_stone("a", extents_m=(1.0, 1.0, 1.0), n_edges=0)
     same = [world_mesh(stone, at(0.5, 0.0, 0.5))] * 2
     assert void_ratio(box_wall, same) == pytest.approx(0.5, abs=0.005)
 
 
-def test_void_ratio_below_a_height_uses_only_that_part_of_the_design(box_wall):
-    slab = box_stone("slab", (2.0, 1.0, 0.5))
+def test_void_ratio_below_a_height_uses_only_that_part_of_the_design(box_wall, make_stone):
+    slab = make_stone("slab", extents_m=(2.0, 1.0, 0.5), n_edges=0)
     meshes = [world_mesh(slab, at(1.0, 0.0, 0.25))]
     assert void_ratio(box_wall, meshes, below_z_m=0.5) == pytest.approx(0.0, abs=0.005)
     assert void_ratio(box_wall, meshes) == pytest.approx(0.5, abs=0.005)
@@ -157,8 +126,8 @@ def test_placement_errors_compare_planned_settled_and_refined_and_skip_removed()
     assert placement_errors([kept, gone], include_removed=True)["planned_vs_settled"].n == 2
 
 
-def test_wall_metrics_of_a_small_build_with_a_removal(box_wall):
-    stones = {"a": box_stone("a", (1.0, 1.0, 0.5)), "b": box_stone("b", (1.0, 1.0, 0.5)), "c": box_stone("c", (0.5, 0.5, 0.5))}
+def test_wall_metrics_of_a_small_build_with_a_removal(box_wall, make_stone):
+    stones = {"a": make_stone("a", extents_m=(1.0, 1.0, 0.5), n_edges=0), "b": make_stone("b", extents_m=(1.0, 1.0, 0.5), n_edges=0), "c": make_stone("c", extents_m=(0.5, 0.5, 0.5), n_edges=0)}
     records = [
         record(0, "a", at(0.5, 0.0, 0.25)),
         record(1, "c", at(1.5, 0.0, 0.75), status="removed"),  # knocked off by the placement of step 2
@@ -190,8 +159,8 @@ def test_wall_metrics_of_a_small_build_with_a_removal(box_wall):
     assert document["void_ratio"] == pytest.approx(m.void_ratio) and document["history"]["steps"] == [0, 1, 2]
 
 
-def test_a_stone_that_falls_on_release_never_counts(box_wall):
-    stones = {"a": box_stone("a", (1.0, 1.0, 0.5)), "b": box_stone("b", (1.0, 1.0, 0.5))}
+def test_a_stone_that_falls_on_release_never_counts(box_wall, make_stone):
+    stones = {"a": make_stone("a", extents_m=(1.0, 1.0, 0.5), n_edges=0), "b": make_stone("b", extents_m=(1.0, 1.0, 0.5), n_edges=0)}
     records = [record(0, "a", at(0.5, 0.0, 0.25)), record(1, "b", at(1.5, 0.0, 0.9), status="removed")]
     events = [EventRecord(step=1, kind="fell", stone_id="b"), EventRecord(step=1, kind="removed", stone_id="b")]
     m = wall_metrics(box_wall, stones, records, events)
@@ -200,8 +169,8 @@ def test_a_stone_that_falls_on_release_never_counts(box_wall):
     np.testing.assert_allclose(m.history.void_ratio, [0.75, 0.75], atol=0.005)
 
 
-def test_timings_override_events_and_settled_poses_can_be_chosen(box_wall):
-    stones = {"a": box_stone("a", (1.0, 1.0, 0.5))}
+def test_timings_override_events_and_settled_poses_can_be_chosen(box_wall, make_stone):
+    stones = {"a": make_stone("a", extents_m=(1.0, 1.0, 0.5), n_edges=0)}
     rec = PlacementRecord(step=0, iteration=0, stone_id="a", status="refined", T_planned=at(0.5, 0, 0.25),
                           T_settled=at(0.5, 0, 0.25), T_refined=at(0.5, 0, 0.45))  # the twin believes it 0.2 m higher
     assert wall_metrics(box_wall, stones, [rec], timings=[1.0, 2.0, 3.0]).compute_s_per_iteration == 2.0
@@ -209,8 +178,8 @@ def test_timings_override_events_and_settled_poses_can_be_chosen(box_wall):
     assert wall_metrics(box_wall, stones, [rec], pose_source="settled").height_reached_m == pytest.approx(0.5)
 
 
-def test_bad_input_is_refused_with_a_clear_message(box_wall):
-    stones = {"a": box_stone("a", (1.0, 1.0, 0.5))}
+def test_bad_input_is_refused_with_a_clear_message(box_wall, make_stone):
+    stones = {"a": make_stone("a", extents_m=(1.0, 1.0, 0.5), n_edges=0)}
     with pytest.raises(InputError, match="no Stone for the recorded ids"):
         wall_metrics(box_wall, {}, [record(0, "a", at(0.5, 0, 0.25))])
     with pytest.raises(InputError, match="pose_source must be one of"):

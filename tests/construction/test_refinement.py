@@ -3,8 +3,18 @@
 import numpy as np
 import pytest
 
-from drystone.construction.refinement import RefinementConfig, ground_height, refine_pose, segment_out_known
-from drystone.geometry.transforms import make_transform, pose_error, rotation_about_axis, transform_points
+from drystone.construction.refinement import (
+    RefinementConfig,
+    ground_height,
+    refine_pose,
+    segment_out_known,
+)
+from drystone.geometry.transforms import (
+    make_transform,
+    pose_error,
+    rotation_about_axis,
+    transform_points,
+)
 from drystone.planning.scene import PlacedStone, Scene
 from drystone.sim.lidar import scan_region, sensor_positions
 from drystone.sim.physics import HeightField

@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from drystone.construction.site import imported_site, site_batch, stock_slot, store_stones
+from drystone.construction.site import (
+    imported_site,
+    site_batch,
+    stock_slot,
+    store_stones,
+)
 from drystone.errors import InputError
 from drystone.planning.scene import Scene
 from drystone.planning.wall import example_wall

@@ -15,9 +15,7 @@ import pytest
 import trimesh
 
 from drystone.construction.metrics import wall_metrics
-from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.errors import InputError
-from drystone.geometry.distance_field import distance_field_from_mesh
 from drystone.geometry.transforms import make_transform, rotation_about_axis
 from drystone.planning.wall import WallDesign, wall_design_toml, wall_from_design
 from drystone.report.build_report import (
@@ -26,41 +24,10 @@ from drystone.report.build_report import (
     write_build_report,
     write_build_report_from_database,
 )
-from drystone.stones.record import (
-    Edges,
-    FormDescriptors,
-    MassProperties,
-    MetaFaces,
-    Stone,
-)
 from drystone.twin.database import Inventory
+from drystone.twin.records import EventRecord, PlacementRecord
 
 DENSITY = 2650.0
-
-
-def box_stone(stone_id: str, extents_m: tuple[float, float, float]) -> Stone:
-    """A box stone centred at the origin (exact box mass properties; no edges)."""
-    box = trimesh.creation.box(extents=extents_m)
-    a, b, c = sorted(extents_m, reverse=True)
-    volume = a * b * c
-    normals = np.asarray(box.face_normals)
-    axis = np.argmax(np.abs(normals), axis=1)
-    labels = 2 * axis + (normals[np.arange(len(normals)), axis] > 0)
-    region_normals = np.zeros((6, 3))
-    region_normals[np.arange(6), np.arange(6) // 2] = np.where(np.arange(6) % 2, 1.0, -1.0)
-    return Stone(
-        id=stone_id, vertices=box.vertices, faces=box.faces, low_vertices=box.vertices, low_faces=box.faces,
-        mass=MassProperties(volume_m3=volume, density_kg_m3=DENSITY, mass_kg=volume * DENSITY, centroid=np.zeros(3),
-                            inertia_kg_m2=np.eye(3), surface_area_m2=float(box.area)),
-        meta_faces=MetaFaces(face_labels=labels, normals=region_normals, areas_m2=np.ones(6), centroids=np.zeros((6, 3)),
-                             errors=np.zeros(6), adjacency=(np.arange(6)[:, None] // 2) != (np.arange(6)[None, :] // 2)),
-        edges=Edges(region_pairs=np.zeros((0, 2)), midpoints=np.zeros((0, 3)), directions=np.zeros((0, 3)), lengths_m=np.zeros(0),
-                    T_stone_edge=np.zeros((0, 2, 4, 4)), fpfh=np.zeros((0, 33))),
-        form=FormDescriptors(dimensions_m=np.array([a, b, c]), zingg_class="equant", sphericity=0.8, flatness=c / b,
-                             elongation=b / a, rectangularity=1.0, convexity=1.0, stackability=1.0),
-        distance_field=distance_field_from_mesh(box.vertices, box.faces, margin_m=0.05, max_nodes_per_axis=8),
-        T_source_stone=np.eye(4),
-    )
 
 
 DESIGN = WallDesign(name="freestanding_box", path_xy_m=((0.0, 0.0), (2.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
@@ -72,10 +39,10 @@ def pose(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, make_stone):
     """A three-placement build of a 2 x 1 x 1 m box design, one stone removed, and its report."""
     wall = wall_from_design(DESIGN)
-    stones = {"a": box_stone("a", (1.0, 0.9, 0.5)), "b": box_stone("b", (0.9, 0.8, 0.5)), "c": box_stone("c", (0.5, 0.4, 0.3))}
+    stones = {"a": make_stone("a", extents_m=(1.0, 0.9, 0.5), n_edges=0), "b": make_stone("b", extents_m=(0.9, 0.8, 0.5), n_edges=0), "c": make_stone("c", extents_m=(0.5, 0.4, 0.3), n_edges=0)}
     records = [
         PlacementRecord(step=0, iteration=0, stone_id="a", status="refined", T_planned=pose(0.5, 0.0, 0.25),
                         T_settled=pose(0.52, 0.0, 0.25), T_refined=pose(0.51, 0.0, 0.25, 0.05)),

@@ -33,8 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from drystone.twin.records import EventRecord, PlacementRecord
-from drystone.construction.refinement import RefinementConfig, ground_height, refine_pose
+from drystone.construction.refinement import (
+    RefinementConfig,
+    ground_height,
+    refine_pose,
+)
 from drystone.construction.site import (
     SITE_BATCH,
     SiteStone,
@@ -47,20 +50,31 @@ from drystone.construction.site import (
 from drystone.errors import InputError
 from drystone.geometry.distance_field import sample_together
 from drystone.geometry.sampling import sample_surface
-from drystone.geometry.transforms import invert_transform, pose_error, rotation_angle, transform_points
+from drystone.geometry.transforms import (
+    invert_transform,
+    pose_error,
+    rotation_angle,
+    transform_points,
+)
 from drystone.planning.executor import LocalExecutor
 from drystone.planning.physics_check import ConvexPartsCache
 from drystone.planning.planner import REJECTIONS, PlannerConfig, PlanResult, plan
 from drystone.planning.rim import find_rim
 from drystone.planning.scene import PlacedStone, Scene
 from drystone.planning.seeding import SeedingConfig
-from drystone.planning.wall import WallDesign, parse_wall_design, wall_design_toml, wall_from_design
+from drystone.planning.wall import (
+    WallDesign,
+    parse_wall_design,
+    wall_design_toml,
+    wall_from_design,
+)
 from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
 from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
 from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
 from drystone.sim.stones import StoneGeneratorConfig
 from drystone.stones.record import Stone
 from drystone.twin.database import Inventory
+from drystone.twin.records import EventRecord, PlacementRecord
 
 Progress = Callable[[str, dict[str, Any]], None]
 """progress(what, figures): what in ("inventory", "reached", "planning", "planned", "placed", "finished")."""
@@ -140,7 +154,7 @@ class BuildConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "BuildConfig":
+    def from_dict(cls, data: dict[str, Any]) -> BuildConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -18,7 +18,11 @@ import numpy as np
 from drystone.errors import InputError
 from drystone.geometry.distance_field import sample_together
 from drystone.geometry.sampling import sample_surface_by_density
-from drystone.geometry.transforms import invert_transform, rotation_about_axis, transform_points
+from drystone.geometry.transforms import (
+    invert_transform,
+    rotation_about_axis,
+    transform_points,
+)
 from drystone.planning.scene import PlacedStone
 from drystone.sim.physics import HeightField
 from drystone.stones.record import Stone

@@ -30,12 +30,21 @@ import trimesh
 from drystone.construction.refinement import RefinementConfig, refine_pose
 from drystone.errors import InputError
 from drystone.geometry.io import MESH_SUFFIXES, read_mesh
-from drystone.geometry.transforms import make_transform, pose_error, rotation_about_axis, transform_points
+from drystone.geometry.transforms import (
+    make_transform,
+    pose_error,
+    rotation_about_axis,
+    transform_points,
+)
 from drystone.planning.wall import WallTarget
 from drystone.sim.inhand_scan import InHandScanConfig, simulate_inhand_scan
 from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
 from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
-from drystone.sim.stones import MATERIAL_DENSITY_KG_M3, StoneGeneratorConfig, generate_stones
+from drystone.sim.stones import (
+    MATERIAL_DENSITY_KG_M3,
+    StoneGeneratorConfig,
+    generate_stones,
+)
 from drystone.stones.accuracy import digitization_error
 from drystone.stones.digitize import DigitizeConfig, digitize_points, stone_from_mesh
 from drystone.stones.record import Stone
@@ -129,7 +138,7 @@ def _digitize_site_stone(job) -> tuple[Stone, object]:
 
 def stock_slot(index: int, wall: WallTarget, *, spacing_m: float = 2.5, per_row: int = 8) -> np.ndarray:
     """(x, y) of stock slot ``index``: rows behind the wall's side -1, ``spacing_m`` apart."""
-    lower, upper = wall.volume_vertices.min(axis=0), wall.volume_vertices.max(axis=0)
+    lower = wall.volume_vertices.min(axis=0)
     row, column = divmod(int(index), per_row)
     return np.array([lower[0] + column * spacing_m, lower[1] - 3.0 - row * spacing_m])
 

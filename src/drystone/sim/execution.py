@@ -22,7 +22,12 @@ import numpy as np
 
 from drystone.errors import InputError
 from drystone.geometry.distance_field import sample_together
-from drystone.geometry.transforms import invert_transform, random_rotation, rotation_about_axis, transform_points
+from drystone.geometry.transforms import (
+    invert_transform,
+    random_rotation,
+    rotation_about_axis,
+    transform_points,
+)
 
 
 @dataclass(frozen=True, kw_only=True)

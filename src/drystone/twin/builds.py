@@ -17,8 +17,13 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from drystone.twin.records import EVENT_KINDS, PLACEMENT_STATUSES, EventRecord, PlacementRecord
 from drystone.errors import InputError
+from drystone.twin.records import (
+    EVENT_KINDS,
+    PLACEMENT_STATUSES,
+    EventRecord,
+    PlacementRecord,
+)
 from drystone.twin.schema import (
     STATUS_TRANSITIONS,
     BuildEventRow,

@@ -23,7 +23,12 @@ from typing import Any
 
 from sqlalchemy import Connection, create_engine, event, func, inspect, select
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, IntegrityError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.exc import (
+    ArgumentError,
+    IntegrityError,
+    NoSuchModuleError,
+    SQLAlchemyError,
+)
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -232,7 +237,7 @@ class Inventory(BuildLog):
             self._closed = True
             self._engine.dispose()
 
-    def __enter__(self) -> "Inventory":
+    def __enter__(self) -> Inventory:
         return self
 
     def __exit__(self, *exc_info: object) -> None:

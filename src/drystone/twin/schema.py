@@ -15,7 +15,18 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Double, ForeignKey, Index, Integer, LargeBinary, MetaData, String, Text
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+)
 from sqlalchemy.dialects import mysql
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
@@ -51,7 +62,7 @@ _NAMING_CONVENTION = {
 
 def utc_now() -> dt.datetime:
     """The current time, timezone-aware, in UTC."""
-    return dt.datetime.now(dt.timezone.utc)
+    return dt.datetime.now(dt.UTC)
 
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
@@ -69,12 +80,12 @@ class UTCDateTime(TypeDecorator[dt.datetime]):
             return None
         if value.tzinfo is None:
             raise ValueError(f"timestamps must be timezone-aware, got naive {value!r}")
-        return value.astimezone(dt.timezone.utc).replace(tzinfo=None)
+        return value.astimezone(dt.UTC).replace(tzinfo=None)
 
     def process_result_value(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
         if value is None:
             return None
-        return value.replace(tzinfo=dt.timezone.utc)
+        return value.replace(tzinfo=dt.UTC)
 
 
 # MySQL's plain BLOB holds 64 KiB; a stone blob is a few hundred KiB to a few MiB.
@@ -251,16 +262,16 @@ class PlanIterationRow(Base):
 
 
 __all__ = [
+    "DATABASE_SCHEMA_VERSION",
+    "ID_LENGTH",
+    "STATUS_TRANSITIONS",
+    "STONE_STATUSES",
     "Base",
     "BuildEventRow",
     "BuildRow",
+    "MetaRow",
     "PlacementRow",
     "PlanIterationRow",
-    "DATABASE_SCHEMA_VERSION",
-    "ID_LENGTH",
-    "MetaRow",
-    "STATUS_TRANSITIONS",
-    "STONE_STATUSES",
     "StoneRow",
     "StoneStatusRow",
     "UTCDateTime",
