@@ -62,7 +62,8 @@ def main() -> None:
                              planner_top=args.top, planner_passes=args.passes, max_iterations=args.iterations)
         if builds and builds[-1]["status"] == "running":
             print(f"resuming build {builds[-1]['id']} in {database.url}")
-            outcome = resume_build(database, int(builds[-1]["id"]), parts=parts, workers=args.workers, progress=progress)
+            outcome = resume_build(database, int(builds[-1]["id"]), parts=parts, workers=args.workers, progress=progress,
+                                   max_iterations=args.iterations)
         elif builds:
             outcome = None
             print(f"build {builds[-1]['id']} in {database.url} is {builds[-1]['status']}: {builds[-1]['reason']}")

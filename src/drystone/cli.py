@@ -137,7 +137,8 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
         if args.resume is not None:
             build_id = None if args.resume == "latest" else int(args.resume)
             console.print(f"drystone {__version__}: resuming build {args.resume} in {database.url}")
-            outcome = resume_build(database, build_id, parts=parts, workers=args.workers, progress=_build_progress(console))
+            outcome = resume_build(database, build_id, parts=parts, workers=args.workers, progress=_build_progress(console),
+                                   max_iterations=args.max_iterations)
         else:
             wall = getattr(args, "wall", None) or defaults.get("wall")
             if not wall:
@@ -617,7 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="machine release error, std per horizontal axis, metres (0.05; demo 0.03)")
         p.add_argument("--rotation-error", type=float, default=None,
                        help="machine release error, std of the rotation angle, degrees (5; demo 3)")
-        p.add_argument("--max-iterations", type=int, default=200, help="planner iterations in this run (it can be resumed)")
+        p.add_argument("--max-iterations", type=int, default=200,
+                       help="planner iterations in this run (200); a build that reaches it can be resumed")
         p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
         p.add_argument("--resume", nargs="?", const="latest", default=None, metavar="BUILD_ID",
                        help="continue an interrupted build (default: the latest running one)")

@@ -211,8 +211,10 @@ def resume_build(
     parts: ConvexPartsCache | None = None,
     workers: int | None = None,
     progress: Progress | None = None,
+    max_iterations: int | None = None,
 ) -> BuildOutcome:
-    """Continue a build that was interrupted (default: the latest one still "running")."""
+    """Continue a build that was interrupted (default: the latest one still "running"), for at
+    most ``max_iterations`` more planner iterations (default: the build's own setting)."""
     if build_id is None:
         running = [b for b in database.builds() if b["status"] == "running"]
         if not running:
@@ -222,6 +224,10 @@ def resume_build(
     if build["status"] != "running":
         raise InputError(f"build {build_id} is {build['status']} ({build['reason']}): nothing to resume")
     loop = _Loop(database, build_id, parts=parts, workers=workers, progress=progress)
+    if max_iterations is not None:
+        if max_iterations < 1:
+            raise InputError(f"max_iterations must be >= 1, got {max_iterations}")
+        loop.config = dataclasses.replace(loop.config, max_iterations=max_iterations)
     loop.commit(events=[EventRecord(step=loop.step, kind="resume", detail={"placements": loop.step})])
     return loop.run()
 
