@@ -122,7 +122,8 @@ def test_plan_without_a_wall_is_a_clear_error(tmp_path, capsys):
 def test_build_then_report_and_probe(tmp_path, capsys):
     db, out = str(tmp_path / "twin.db"), tmp_path / "report"
     args = ["build", "--wall", "demo", "--stones", "5", "--size-range", "0.3", "0.45", "--inventory-min", "4",
-            "--inventory-max", "5", "--seeds", "300", "--top", "60", "--passes", "1", "--perfect-scan", "--max-iterations", "1",
+            "--inventory-max", "5", "--seeds", "300", "--top", "60", "--passes", "1", "--perfect-scan", "--stand-in-grasp",
+            "--max-iterations", "1",
             "--workers", "1", "--db", db, "--out", str(out)]
     assert main(args) == 0
     printed = capsys.readouterr().out

@@ -98,8 +98,8 @@ def _build_progress(console):
     def progress(what: str, figures: dict) -> None:
         elapsed = time.perf_counter() - start
         if what == "placed" and figures.get("skipped"):
-            console.print(f"[{elapsed:6.0f} s] skipped {figures['stone']} (step {figures['step']}): its planned pose runs "
-                          f"into a stone placed before it, as built")
+            reason = figures.get("reason", "its planned pose runs into a stone placed before it, as built")
+            console.print(f"[{elapsed:6.0f} s] skipped {figures['stone']} (step {figures['step']}): {reason}")
         elif what == "placed":
             removed = f", {figures['removed']} taken out" if figures["removed"] else ""
             console.print(f"[{elapsed:6.0f} s] placed {figures['stone']} (step {figures['step']}, error "
@@ -116,6 +116,8 @@ def _build_progress(console):
         elif what == "inventory" and "picking" in figures:
             console.print(f"[{elapsed:6.0f} s] picking, scanning and storing {figures['picking']} stones "
                           f"({figures['inventory']} in the inventory)")
+        elif what == "inventory" and "not_picked" in figures:
+            console.print(f"[{elapsed:6.0f} s] site stone {figures['not_picked']} left on the site: {figures['reason']}")
         elif what == "finished":
             console.print(f"[{elapsed:6.0f} s] {figures['status']}: {figures['reason']}")
 
@@ -155,6 +157,7 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
                                  planner_top=args.top or defaults.get("top", 5_000),
                                  planner_passes=args.passes or defaults.get("passes", 2),
                                  simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations, execution=execution,
+                                 grasp_planning=not getattr(args, "stand_in_grasp", False),
                                  site_folder=str(Path(args.import_folder).resolve()) if getattr(args, "import_folder", None) else None,
                                  site_units=getattr(args, "units", None), site_scale=getattr(args, "scale", 1.0))
             supply = f"the meshes in {config.site_folder}" if config.site_folder else f"{config.site_stones} generated site stones"
@@ -614,6 +617,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")
         p.add_argument("--passes", type=int, choices=(1, 2), default=None, help="registration+physics passes (2; demo 1)")
         p.add_argument("--perfect-scan", action="store_true", help="digitize from the true meshes instead of simulated scans")
+        p.add_argument("--stand-in-grasp", action="store_true",
+                       help="pick with the stand-in grasp that always holds, instead of planned grasps executed in MuJoCo")
         p.add_argument("--position-error", type=float, default=None,
                        help="machine release error, std per horizontal axis, metres (0.05; demo 0.03)")
         p.add_argument("--rotation-error", type=float, default=None,

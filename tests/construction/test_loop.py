@@ -14,7 +14,7 @@ from drystone.construction.loop import BuildConfig, resume_build
 from drystone.twin.database import Inventory
 
 TINY = dict(site_stones=10, inventory_min=5, inventory_max=6, stone_size_range_m=(0.3, 0.5), planner_seeds=400,
-            planner_top=80, planner_passes=1, simulated_scan=False, max_iterations=2)
+            planner_top=80, planner_passes=1, simulated_scan=False, grasp_planning=False, max_iterations=2)
 
 CHILD = textwrap.dedent("""
     import sys
@@ -35,13 +35,15 @@ def _check_consistent(database: Inventory, build_id: int) -> None:
     assert len(in_wall) == len(set(in_wall)), "a stone is in the wall twice"
     statuses = {row["id"]: row["status"] for row in database.list()}
     build_stones = sorted(s for s in statuses if s.startswith(f"b{build_id}-"))
-    assert build_stones == [f"b{build_id}-{i:03d}" for i in range(len(build_stones))], "site stones skipped or repeated"
+    events = database.events(build_id)
+    not_picked = [f"b{build_id}-{e.detail['site_index']:03d}" for e in events if e.kind == "not picked"]
+    assert sorted(build_stones + not_picked) == [f"b{build_id}-{i:03d}" for i in range(len(build_stones) + len(not_picked))], \
+        "site stones skipped or repeated"
     for stone_id in build_stones:
         assert (statuses[stone_id] == "placed") == (stone_id in in_wall), stone_id
-    events = database.events(build_id)
     placed_steps = [e.step for e in events if e.kind == "placement"]
     assert len(placed_steps) == len(set(placed_steps)), "a placement was executed twice"
-    assert set(placed_steps) == {r.step for r in records if r.status != "planned"}
+    assert set(placed_steps) == {r.step for r in records if r.T_executed is not None}
     stored = [e.stone_id for e in events if e.kind == "inventory"]
     assert sorted(stored) == build_stones, "a stone was stored twice or without its record"
     for record in records:

@@ -127,16 +127,20 @@ def test_interventions_and_planning_time_are_priced_by_their_settings():
 
 def test_counts_from_the_loop_log():
     T = np.eye(4)
-    records = [PlacementRecord(step=i, iteration=0, stone_id=f"s{i}", status=s, T_planned=T)
+    records = [PlacementRecord(step=i, iteration=0, stone_id=f"s{i}", status=s, T_planned=T,
+                               T_executed=None if s == "planned" else T)
                for i, s in enumerate(("refined", "placed", "removed", "planned"))]
+    # a placement skipped before release (no grasp held) never reached the wall
+    records.append(PlacementRecord(step=4, iteration=0, stone_id="s4", status="removed", T_planned=T, note="skipped"))
     events = [EventRecord(step=0, kind="inventory", detail={"scanned": 20}),
               EventRecord(step=0, kind="placement", stone_id="s0", detail={"reoriented": True, "failed_grasps": 2}),
               EventRecord(step=1, kind="placement", stone_id="s1", detail={"reoriented": False}),
               EventRecord(step=2, kind="placement", stone_id="s2", detail={"reoriented": False}),
               EventRecord(step=3, kind="settled badly", stone_id="s2"), EventRecord(step=3, kind="removed", stone_id="s2"),
-              EventRecord(step=3, kind="probe", stone_id="s0"), EventRecord(step=3, kind="iteration", detail={"compute_s": 12.5})]
+              EventRecord(step=3, kind="probe", stone_id="s0"), EventRecord(step=3, kind="iteration", detail={"compute_s": 12.5}),
+              EventRecord(step=4, kind="skipped", stone_id="s4", detail={"failed_grasps": 3})]
     counts = CycleCounts.from_log(records, events)
-    assert (counts.placements, counts.reoriented, counts.scans, counts.failed_grasps, counts.removals, counts.probes) == (3, 1, 20, 2, 1, 1)
+    assert (counts.placements, counts.reoriented, counts.scans, counts.failed_grasps, counts.removals, counts.probes) == (3, 1, 20, 5, 1, 1)
     assert counts.planning_s == 12.5
     # Without reorientation flags or scan counts: the mean placement time, one scan per stone placed.
     plain = CycleCounts.from_log(records, [EventRecord(step=0, kind="placement", stone_id="s0")])

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from drystone.construction.handling import HandlingConfig, HandlingResult, pick_for_placement
 from drystone.construction.refinement import (
     RefinementConfig,
     ground_height,
@@ -131,6 +132,13 @@ class BuildConfig:
     max_iterations: int = 200
     settle_time_s: float = 3.0
     """Simulated seconds the wall may take to come to rest after each placement."""
+    grasp_planning: bool = True
+    """Plan every pick's grasps and execute them in MuJoCo (`drystone.construction.handling`): at
+    the site on the stone's map segment, and from the stock area into the wall with pick and place
+    (reorientation when needed). Off: the stand-in grasp, which always holds (faster, for tests)."""
+    grasp_attempts: int = 3
+    """Grasp plans tried per pick; each failed execution starts a fresh plan (paper: "the grasp
+    planner started afresh"). A stone none holds stays on the site, or in the inventory."""
     settle_reach_m: float = 0.5
     """Wall stones within this gap of the new stone's bounding sphere move with it while it settles; the
     rest of the wall is held still (it was at rest before, and soft contacts would make it creep)."""
@@ -144,8 +152,8 @@ class BuildConfig:
             raise InputError(f"stone_size_range_m must be 0 < low <= high, got {self.stone_size_range_m}")
         if self.planner_passes not in (1, 2) or self.planner_seeds < 1 or self.planner_top < 1:
             raise InputError("planner_passes must be 1 or 2, planner_seeds and planner_top >= 1")
-        if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1:
-            raise InputError("max_attempts_per_stone, max_iterations and release_attempts must be >= 1")
+        if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1:
+            raise InputError("max_attempts_per_stone, max_iterations, release_attempts and grasp_attempts must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -258,6 +266,12 @@ class _Loop:
         self.records: dict[int, PlacementRecord] = {r.step: r for r in database.placements(build_id)}
         self.planner_config = self.config.planner()
         self._imported: list[SiteStone] | None = None
+        events = database.events(build_id)
+        self.not_picked = sum(e.kind == "not picked" for e in events)
+        self.stored_poses: dict[str, tuple[np.ndarray, np.ndarray]] = {
+            e.stone_id: (np.asarray(e.detail["T_stored_refined"]), np.asarray(e.detail["T_stored_settled"]))
+            for e in events if e.kind == "inventory" and e.stone_id and "T_stored_refined" in e.detail}
+        self.handling = HandlingConfig(attempts=self.config.grasp_attempts) if self.config.grasp_planning else None
         self.lidar = SiteLidarConfig()
         self.refinement = RefinementConfig()
         self.started = time.perf_counter()
@@ -349,7 +363,8 @@ class _Loop:
 
     # --- inventory --------------------------------------------------------------------------
     def site_taken(self) -> int:
-        return len(self.stones)
+        """Site stones dealt with: stored, or given up on (not found, or no grasp held)."""
+        return len(self.stones) + self.not_picked
 
     def site_size(self) -> int:
         if self.config.site_folder is None:
@@ -377,28 +392,39 @@ class _Loop:
         return stones
 
     def top_up(self, count: int) -> None:
-        """Pick, scan, digitize and store up to ``count`` more site stones, one transaction each."""
-        first = self.site_taken()
-        last = min(first + count, self.site_size())
-        if last <= first:
-            return
-        jobs = [(index, f"{self.id_prefix}{index:03d}", site_stone) for index, site_stone in self.site_stones(first, last)]
-        self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
+        """Find, pick, scan, digitize and store ``count`` more site stones (fewer when the site runs
+        out), one transaction each; stones given up on are logged and the next ones tried."""
+        wanted = len(self.inventory()) + count
+        while len(self.inventory()) < wanted and self.site_left() > 0:
+            first = self.site_taken()
+            last = min(first + wanted - len(self.inventory()), self.site_size())
+            jobs = [(index, f"{self.id_prefix}{index:03d}", site_stone) for index, site_stone in self.site_stones(first, last)]
+            self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
+            store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
+                         lidar=self.lidar, refinement=self.refinement, workers=self.workers,
+                         simulated_scan=self.config.simulated_scan, handling=self.handling,
+                         on_stored=self.stored, on_not_picked=self.not_picked_at)
 
-        def stored(item: StoredStone) -> None:
-            stone = item.stone
-            stone = dataclasses.replace(stone, provenance={**stone.provenance, "build": self.build_id,
-                                                           "site_index": item.site_index})
-            self.commit(new_stones=[(stone, str(stone.provenance.get("source", "site")))],
-                        events=[EventRecord(step=self.step, kind="inventory", stone_id=stone.id, detail={
-                "site_index": item.site_index, "T_site": item.T_site.tolist(), "T_stored_settled": item.T_stored_settled.tolist(),
-                "T_stored_refined": item.T_stored_refined.tolist(), "digitization": item.digitization})])
-            self.stones[stone.id] = stone
-            self.report("inventory", stored=stone.id, inventory=len(self.inventory()))
+    def stored(self, item: StoredStone) -> None:
+        stone = item.stone
+        stone = dataclasses.replace(stone, provenance={**stone.provenance, "build": self.build_id,
+                                                       "site_index": item.site_index})
+        site_pick = stone.provenance.get("site_pick", {})
+        self.commit(new_stones=[(stone, str(stone.provenance.get("source", "site")))],
+                    events=[EventRecord(step=self.step, kind="inventory", stone_id=stone.id, detail={
+            "site_index": item.site_index, "T_site": item.T_site.tolist(), "T_stored_settled": item.T_stored_settled.tolist(),
+            "T_stored_refined": item.T_stored_refined.tolist(), "digitization": item.digitization,
+            "failed_grasps": int(site_pick.get("failed_grasps", 0))})])
+        self.stones[stone.id] = stone
+        self.stored_poses[stone.id] = (item.T_stored_refined, item.T_stored_settled)
+        self.report("inventory", stored=stone.id, inventory=len(self.inventory()))
 
-        store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
-                     lidar=self.lidar, refinement=self.refinement, workers=self.workers,
-                     simulated_scan=self.config.simulated_scan, on_stored=stored)
+    def not_picked_at(self, site_index: int, detail: dict) -> None:
+        failed = int(detail.get("site_pick", {}).get("failed_grasps", 0))
+        self.commit(events=[EventRecord(step=self.step, kind="not picked", detail={
+            "site_index": site_index, "failed_grasps": failed, **detail})])
+        self.not_picked += 1
+        self.report("inventory", not_picked=site_index, reason=detail.get("reason") or detail.get("site_pick", {}).get("reason", ""))
 
     # --- planning ---------------------------------------------------------------------------
     def twin_scene(self) -> Scene:
@@ -453,8 +479,33 @@ class _Loop:
                                                              detail={"penetration_m": deepest})])
         self.records[record.step] = skipped
         self.report("placed", step=record.step, stone=stone.id, removed=1, placed=len(self.in_wall()),
-                    top_m=self.top_m(), design_height_m=self.design.max_height_m, error_m=float("nan"), skipped=True)
+                    top_m=self.top_m(), design_height_m=self.design.max_height_m, error_m=float("nan"), skipped=True,
+                    reason="its planned pose runs into a stone placed before it, as built")
         return True
+
+    def pick(self, record: PlacementRecord) -> HandlingResult:
+        """Plan the pick and place of a planned stone from where it is stored and execute its grasps;
+        when none holds, the placement is skipped (the stone stays in the inventory)."""
+        stone = self.stones[record.stone_id]
+        T_believed, T_true = self.stored_poses[stone.id]
+        result = pick_for_placement(stone, T_world_believed=T_believed, T_world_true=T_true, T_world_target=record.T_planned,
+                                    n_place=record.n_place, scene=self.twin_scene(), ground=self.ground,
+                                    convex_parts=self.parts, rng=np.random.default_rng([self.config.seed, record.step, 4]),
+                                    config=self.handling)
+        if result.ok:
+            return result
+        attempts = self.state["attempts"]
+        attempts[stone.id] = int(attempts.get(stone.id, 0)) + 1
+        retire = attempts[stone.id] >= self.config.max_attempts_per_stone
+        skipped = dataclasses.replace(record, status="removed", note=f"skipped: {result.reason}")
+        self.commit(placements=[skipped], statuses=[(stone.id, "removed", f"no grasp held in build {self.build_id}")] if retire else [],
+                    events=[EventRecord(step=record.step, kind="skipped", stone_id=stone.id, detail={
+                        "grasp": result.detail(), "failed_grasps": result.failed_grasps, "retired": retire})])
+        self.records[record.step] = skipped
+        self.report("placed", step=record.step, stone=stone.id, removed=1, placed=len(self.in_wall()),
+                    top_m=self.top_m(), design_height_m=self.design.max_height_m, error_m=float("nan"), skipped=True,
+                    reason=result.reason[:200])
+        return result
 
     def top_m(self) -> float:
         return max((float(transform_points(r.T_believed, self.stones[r.stone_id].low_vertices)[:, 2].max())
@@ -467,6 +518,9 @@ class _Loop:
         stone = self.stones[record.stone_id]
         wall_records = self.in_wall()
         if self.skip_if_invalid(record, wall_records):
+            return
+        grasp = self.pick(record) if self.handling is not None else None
+        if self.handling is not None and not grasp.ok:
             return
         # The machine lowers the stone along its approach to first contact. When first contact
         # comes far above the planned pose (the error wedged it on a neighbour), it lifts the stone
@@ -564,6 +618,8 @@ class _Loop:
         events.insert(0, EventRecord(step=record.step, kind="placement", stone_id=stone.id, detail={
             "planned_vs_settled": list(planned_vs_settled), "released_moved_m": new_moved, "released_turned_deg": new_turned,
             "release_attempts": len(tries), "release_lift_m": lift,
+            **({} if grasp is None else {"grasp": grasp.detail(), "failed_grasps": grasp.failed_grasps,
+                                         "reoriented": grasp.reoriented}),
             "settle": {"rested": settled.rested, "simulated_s": settled.simulated_s, "reason": settled.reason},
             "refinement": refinement_detail, "disturbed": [changed[s].stone_id for s in disturbed]}))
         self.commit(placements=list(changed.values()), events=events, statuses=statuses)

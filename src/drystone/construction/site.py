@@ -5,8 +5,11 @@ to the ground for storage, with their pose refined by the LiDAR map upon release
 inventory holds 20 to 40 stones.
 
 What is simulated and what stands in (named so in every stone's provenance and in the report):
-- **Finding stones**: the site's true stone segments are used (no perception yet).
-- **Picking**: the simple stand-in grasp of `drystone.sim.inhand_scan` (no grasp planner yet).
+- **Finding stones**: the site LiDAR maps each stone where it lies; its segment of the map is
+  the true one (the simulation's labels of the returns) unless a perception finder is given.
+- **Picking**: with a `HandlingConfig`, grasps are planned on that segment and executed in MuJoCo
+  (`drystone.construction.handling`), retried on failure; a stone no grasp holds stays on the
+  site. Without one, the simple stand-in grasp of `drystone.sim.inhand_scan` (always holds).
 - **Physics of a stone alone on flat ground** uses its convex hull: on a plane a stone rests on
   hull points only, so the rest pose is the same.
 - **The physical stone** from digitization on is its digitized mesh: the simulated world and the
@@ -19,6 +22,7 @@ of real stones, in file-name order).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -27,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from drystone.construction.handling import HandlingConfig, pick_from_site
 from drystone.construction.refinement import RefinementConfig, refine_pose
 from drystone.errors import InputError
 from drystone.geometry.io import MESH_SUFFIXES, read_mesh
@@ -120,8 +125,8 @@ def imported_site(folder: str | os.PathLike, *, units: str | None = None, scale:
 def _digitize_site_stone(job) -> tuple[Stone, object]:
     """Scan one site stone in hand and digitize it (or digitize its true mesh: a perfect scan)."""
     stone_id, site_stone, seed, scan_config, config, simulated = job
-    provenance = {**site_stone.source, "grasp": "simple stand-in grasp across the intermediate axis (no grasp planner yet)",
-                  "finding": "true site segments (no perception yet)"}
+    provenance = {**site_stone.source, "grasp": "simple stand-in grasp across the intermediate axis (no grasp planner)",
+                  "finding": "true site segments (no perception)"}
     if not simulated:
         stone = stone_from_mesh(site_stone.vertices, site_stone.faces, stone_id=stone_id, density_kg_m3=site_stone.density_kg_m3,
                                 config=config, provenance={**provenance, "scan": "perfect (the true mesh)"}).stone
@@ -134,6 +139,44 @@ def _digitize_site_stone(job) -> tuple[Stone, object]:
     truth = digitization_error(result.stone, transform_points(scan.T_ee_stone, site_stone.vertices), site_stone.faces,
                                rng=np.random.default_rng(seed))
     return result.stone, truth
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class FoundStone:
+    """A stone as the machine finds it on the site: its segment of the map, and the rest of the map around it."""
+
+    segment_world: np.ndarray
+    """(N, 3) map points of the stone."""
+    obstacles_world: np.ndarray
+    """(M, 3) map points of everything else near it (ground, other stones)."""
+    viewpoint: np.ndarray
+    """(3,) a sensor position that saw the segment (normals are oriented toward it)."""
+    detail: dict
+    """How it was found (for the stone's provenance)."""
+
+
+SiteFinder = Callable[[Sequence[tuple[np.ndarray, np.ndarray]], int, np.random.Generator], FoundStone | None]
+"""``finder(meshes, target, rng)``: the world meshes of the site around a stone (the ground
+first), which of them is the stone to pick, and a generator; returns the stone as found, or None
+when it was not found."""
+
+
+def true_segment_finder(lidar: SiteLidarConfig = SiteLidarConfig()) -> SiteFinder:
+    """Map the stone with the site LiDAR and take its returns by the simulation's truth (no perception)."""
+
+    def find(meshes, target, rng):
+        vertices = meshes[target][0]
+        centre = vertices.mean(axis=0)
+        sensors = sensor_positions(centre, across=np.array([0.0, -1.0, 0.0]), config=lidar)
+        radius = float(np.linalg.norm(vertices - centre, axis=1).max()) + 0.5
+        scan = scan_region(meshes, sensors, centre, radius, rng=rng, config=lidar)
+        on_stone = scan.mesh_index == target
+        if on_stone.sum() < 4:
+            return None
+        return FoundStone(segment_world=scan.points[on_stone], obstacles_world=scan.points[~on_stone],
+                          viewpoint=sensors[0], detail={"finding": "true site segment of the LiDAR map (no perception)"})
+
+    return find
 
 
 def stock_slot(index: int, wall: WallTarget, *, spacing_m: float = 2.5, per_row: int = 8) -> np.ndarray:
@@ -179,11 +222,17 @@ def store_stones(
     physics: PhysicsConfig = PhysicsConfig(),
     workers: int | None = None,
     simulated_scan: bool = True,
+    handling: HandlingConfig | None = None,
+    finder: SiteFinder | None = None,
     on_stored: Callable[[StoredStone], None] | None = None,
+    on_not_picked: Callable[[int, dict], None] | None = None,
 ) -> list[StoredStone]:
-    """Pick, scan, digitize and store each ``(site_index, stone_id, generated)``; ``on_stored`` is
-    called as each is done (to commit it), in input order. Without ``simulated_scan`` each stone is
-    digitized from its true mesh (a perfect scan: faster, for tests)."""
+    """Find, pick, scan, digitize and store each ``(site_index, stone_id, generated)``; ``on_stored``
+    is called as each is done (to commit it), in input order. Without ``simulated_scan`` each stone
+    is digitized from its true mesh (a perfect scan: faster, for tests). With ``handling`` the pick
+    is planned on the stone's map segment (from ``finder``, default `true_segment_finder`) and
+    executed in MuJoCo; a stone that is not found, or that no grasp holds, stays on the site and
+    ``on_not_picked(site_index, detail)`` is called instead."""
     if not generated:
         return []
     jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize, simulated_scan)
@@ -191,7 +240,26 @@ def store_stones(
     digitizer = _digitize_site_stone
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     world = PhysicsWorld(*ground_mesh, config=physics)
+    finder = finder if finder is not None else true_segment_finder(lidar)
     stored = []
+
+    def pick(index: int, site_stone: SiteStone, body: RigidBody, rng: np.random.Generator) -> dict | None:
+        """Find and grasp the stone lying at ``body``'s pose; the detail for its provenance, or None (not picked)."""
+        meshes = [ground_mesh, (transform_points(body.T_world_body, site_stone.vertices), site_stone.faces)]
+        found = finder(meshes, 1, rng)
+        if found is None:
+            if on_not_picked is not None:
+                on_not_picked(index, {"reason": "not found on the site"})
+            return None
+        result = pick_from_site(found.segment_world, found.obstacles_world, body, ground, rng=rng,
+                                viewpoint=found.viewpoint, config=handling)
+        detail = {**found.detail, "grasp": "planned on the map segment, executed in MuJoCo (drystone.construction.handling)",
+                  "site_pick": result.detail()}
+        if not result.ok:
+            if on_not_picked is not None:
+                on_not_picked(index, detail)
+            return None
+        return detail
 
     def finish(index: int, site_stone: SiteStone, stone: Stone, truth) -> None:
         rng = np.random.default_rng([seed, index, 2])
@@ -199,8 +267,14 @@ def store_stones(
         mesh = site_stone.mesh
         mesh.density = site_stone.density_kg_m3
         site_start = _resting_start(site_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
-        T_site = world.drop(_hull_body(f"site-{index}", site_stone.vertices, float(mesh.mass),
-                                       np.asarray(mesh.moment_inertia, dtype=float), site_start)).T_world_body_final
+        site_body = _hull_body(f"site-{index}", site_stone.vertices, float(mesh.mass),
+                               np.asarray(mesh.moment_inertia, dtype=float), site_start)
+        T_site = world.drop(site_body).T_world_body_final
+        if handling is not None:
+            picked = pick(index, site_stone, site_body.with_pose(T_site), rng)
+            if picked is None:
+                return
+            stone = dataclasses.replace(stone, provenance={**stone.provenance, **picked})
         release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
                                  float(ground.heights_m.min()))
         settled = world.drop(_hull_body(stone.id, stone.low_vertices, stone.mass.mass_kg, stone.mass.inertia_kg_m2,

@@ -104,18 +104,23 @@ class CycleCounts:
     def from_log(cls, records: Sequence[PlacementRecord], events: Sequence[EventRecord] = ()) -> CycleCounts:
         """Counts from the loop's records and event log.
 
-        placements: records that reached the wall (status placed, refined or removed).
+        placements: records that reached the wall (status placed or refined, or removed after the
+            machine released them: a "placement" event or T_executed; skipped ones never left the
+            inventory).
         reoriented: "placement" events with ``detail["reoriented"]`` (True/False); None unless
             every placement event carries the key.
         scans: one per "inventory" event that names a stone (the loop logs each stone it scans
             and stores), or ``detail["scanned"]`` where an event gives a count; without inventory
             events, the distinct stones placed (each was scanned once).
-        failed_grasps: the sum of ``detail["failed_grasps"]`` over "placement" events.
+        failed_grasps: the sum of ``detail["failed_grasps"]`` over the events of picks ("inventory",
+            "not picked", "placement", "skipped").
         removals: distinct (stone, step) among "fell" and "removed" events.
         probes: "probe" events. planning_s: `iteration_compute_s` of "iteration" events.
         """
-        placed = [r for r in records if r.status in ("placed", "refined", "removed")]
         placement_events = [e for e in events if e.kind == "placement"]
+        released = {e.step for e in placement_events}
+        placed = [r for r in records if r.status in ("placed", "refined")
+                  or (r.status == "removed" and (r.T_executed is not None or r.step in released))]
         flags = [e.detail.get("reoriented") for e in placement_events]
         reoriented = sum(bool(f) for f in flags) if placement_events and all(f is not None for f in flags) else None
         if reoriented is not None:
@@ -129,7 +134,8 @@ class CycleCounts:
             placements=len(placed),
             reoriented=reoriented,
             scans=scans,
-            failed_grasps=sum(int(e.detail.get("failed_grasps", 0)) for e in placement_events),
+            failed_grasps=sum(int(e.detail.get("failed_grasps", 0)) for e in events
+                              if e.kind in ("inventory", "not picked", "placement", "skipped")),
             removals=len({(e.stone_id, e.step) for e in events if e.kind in ("fell", "removed")}),
             probes=sum(e.kind == "probe" for e in events),
             planning_s=float(sum(iteration_compute_s(e) or 0.0 for e in events if e.kind == "iteration")),
