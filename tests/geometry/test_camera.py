@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from drystone.errors import InputError
-from drystone.geometry.camera import CameraIntrinsics, look_at, pixel_indices, pixel_rays, project
+from drystone.geometry.camera import (
+    CameraIntrinsics,
+    look_at,
+    pixel_indices,
+    pixel_rays,
+    project,
+)
 
 
 def test_pixel_rays_project_back_to_their_own_pixels():

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from drystone.config import load_config
-from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.errors import InputError
 from drystone.planning.wall import example_wall
 from drystone.report.carbon import (
@@ -20,6 +19,7 @@ from drystone.report.carbon import (
     wall_carbon,
 )
 from drystone.report.time_model import CycleCounts, TimeModel, machine_time
+from drystone.twin.records import EventRecord, PlacementRecord
 
 # --- the equivalent concrete wall ------------------------------------------------------------
 

@@ -33,7 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from drystone.construction.handling import HandlingConfig, HandlingResult, pick_for_placement
+from drystone.construction.handling import (
+    HandlingConfig,
+    HandlingResult,
+    pick_for_placement,
+)
 from drystone.construction.refinement import (
     RefinementConfig,
     ground_height,

@@ -14,7 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from drystone.errors import InputError
-from drystone.geometry.transforms import check_transform, invert_transform, transform_points
+from drystone.geometry.transforms import (
+    check_transform,
+    invert_transform,
+    transform_points,
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,14 +39,14 @@ class CameraIntrinsics:
             raise InputError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
 
     @classmethod
-    def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> "CameraIntrinsics":
+    def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> CameraIntrinsics:
         """Square pixels, principal point at the image centre."""
         if not 0.0 < horizontal_fov_deg < 180.0:
             raise InputError(f"horizontal_fov_deg must be in (0, 180), got {horizontal_fov_deg}")
         f = 0.5 * width / math.tan(math.radians(horizontal_fov_deg) / 2.0)
         return cls(width=width, height=height, fx=f, fy=f, cx=width / 2.0, cy=height / 2.0)
 
-    def scaled(self, factor: float) -> "CameraIntrinsics":
+    def scaled(self, factor: float) -> CameraIntrinsics:
         """The same camera at ``factor`` times the resolution (for down-sampled images)."""
         if not factor > 0:
             raise InputError(f"factor must be positive, got {factor}")

@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 
 from drystone.construction.metrics import WallMetrics
-from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.errors import InputError
 from drystone.geometry.io import atomic_write_bytes
 from drystone.planning.wall import WallTarget
 from drystone.report.carbon import CarbonAssessment, CarbonFactors, wall_carbon
 from drystone.report.time_model import CycleCounts, MachineTime, TimeModel, machine_time
 from drystone.stones.record import Stone
+from drystone.twin.records import EventRecord, PlacementRecord
 
 REPORT_SCHEMA_VERSION = 1
 

@@ -24,8 +24,8 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from drystone.construction.metrics import iteration_compute_s
-from drystone.twin.records import EventRecord, PlacementRecord
 from drystone.errors import InputError
+from drystone.twin.records import EventRecord, PlacementRecord
 
 MIN = 60.0
 """Seconds per minute."""
