@@ -1,6 +1,6 @@
 """Viewer benchmark: load a twin of a 1000-stone wall in headless Chromium.
 
-    python benchmarks/viewer.py [--stones 1000] [--unique 8] [--candidates 300] [--seed 5] [--keep DIR]
+    python benchmarks/viewer.py [--stones 1000] [--unique 8] [--candidates 300] [--seed 5] [--keep DIR] [--repeat N]
 
 Digitizes ``--unique`` generated boulders (I = 0.4-1.0 m, 4,000 faces, as in the planner's
 tests), stores ``--stones`` of them in a fresh SQLite twin (copies under their own ids: a copy
@@ -11,8 +11,13 @@ does. Then serves it with `drystone.viewer.serve` and opens the page in a fresh 
 Chromium (software WebGL: this machine has no GPU): once with previews only, once with the full
 meshes streamed after them, and once on an empty twin (what the page costs by itself). Prints
 seconds from navigation until the server has sent the first pass (the previews of every stone),
-until the page returns a rendered frame showing them (interactive), until the second pass has been
-sent, and the time of one frame then.
+until the page's own canvas has drawn the wall's previews (what the user sees: the first animation
+frame that drew 90 % of their triangles), until the page returns a rendered frame showing them
+(`get_render`, queued behind whatever the server sent before it: with full meshes, the whole
+second pass), until the second pass has been sent, and the time of one frame then. Each line also
+gives the CPU seconds Chromium (all its processes) spent until that frame, and the load average:
+on a shared machine wall-clock figures move with the load, the CPU seconds much less.
+``--repeat N`` runs each case N times.
 
 Needs the viewer extra (viser), selenium and Debian's chromium and chromium-driver.
 """
@@ -98,6 +103,53 @@ def browser_open():
     return webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
 
 
+def process_tree_cpu_s(root_pid: int) -> float:
+    """User + system CPU seconds of a process and all its descendants (Linux /proc; 0 elsewhere)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc") if os.path.isdir("/proc") else ():
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    total, stack = 0.0, [root_pid]
+    while stack:
+        pid = stack.pop()
+        stack.extend(children.get(pid, []))
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
+
+
+# Runs in the page from its first script on: the time (ms since navigation) of the first animation
+# frame after the page's own renderer drew at least `min_triangles` (its canvas, as the user sees it).
+_WATCH_FIRST_DRAW = """
+window.__drystoneDrawn = null;
+(function watch() {
+  const points = window.__viserTestpoints;
+  if (points && points.rendererInfo.render.triangles >= %d) { window.__drystoneDrawn = performance.now(); return; }
+  requestAnimationFrame(watch);
+})();
+"""
+
+
+def wall_preview_faces(server) -> int:
+    """Faces of the first pass of the last build's wall as the page shows it (removed stones hidden)."""
+    from drystone.viewer.state import wall_state
+
+    builds = list(server.data.builds.values())
+    if not builds:
+        return 0
+    states = wall_state(builds[-1].placements, builds[-1].events)
+    return sum(len(server.data.preview[s.stone_id][1]) for s in states if s.status != "removed" and s.stone_id in server.data.preview)
+
+
 def time_page(db: Path, *, second_pass: str) -> str:
     """Serve ``db``, open it in a fresh headless Chromium, return the timings as one line."""
     from drystone.viewer.server import serve
@@ -108,13 +160,26 @@ def time_page(db: Path, *, second_pass: str) -> str:
     served = time.perf_counter() - start
     browser = browser_open()
     try:
+        wall_faces = wall_preview_faces(server)
+        if wall_faces:  # 90 %: a group the camera does not see is not drawn
+            browser.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": _WATCH_FIRST_DRAW % int(0.9 * wall_faces)})
+        chromium = browser.service.process.pid
+        cpu_before = process_tree_cpu_s(chromium)
         start = time.perf_counter()
         browser.get(server.url)
         session = server.wait_for_page(timeout_s=300)
         first = time.perf_counter() - start
         session.client.get_render(360, 640, timeout=300)
         frame = time.perf_counter() - start
-        line = f"serve {served:.2f} s; page: first pass sent {first:.2f} s, first frame {frame:.2f} s"
+        cpu = process_tree_cpu_s(chromium) - cpu_before
+        line = f"serve {served:.2f} s; page: first pass sent {first:.2f} s, "
+        if wall_faces:
+            drawn = None
+            while drawn is None and time.perf_counter() - start < 300:
+                drawn = browser.execute_script("return window.__drystoneDrawn;")
+                time.sleep(0.05)
+            line += f"wall drawn in the page {drawn / 1000:.2f} s, " if drawn is not None else "wall not drawn in 300 s, "
+        line += f"first frame {frame:.2f} s (Chromium CPU {cpu:.1f} s, load {os.getloadavg()[0]:.1f})"
         if second_pass != "none":
             server.wait_for_page(timeout_s=300, second_pass=True)
             second = time.perf_counter() - start
@@ -140,6 +205,7 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=300)
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--keep", type=Path, default=None, help="keep the twin in this folder (and reuse one made there before)")
+    parser.add_argument("--repeat", type=int, default=1, help="time each case this many times")
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -156,9 +222,10 @@ def main() -> None:
                   f"{made['digitize_s']:.1f} s, stored in {made['store_s']:.1f} s")
         Inventory(empty).close()
         print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; Chromium renders in software (SwiftShader)")
-        print("empty twin (the page's own cost):", time_page(empty, second_pass="none"))
-        print("wall, previews only:             ", time_page(path, second_pass="none"))
-        print("wall, full meshes streamed after:", time_page(path, second_pass="full"))
+        for _ in range(max(args.repeat, 1)):
+            print("empty twin (the page's own cost):", time_page(empty, second_pass="none"), flush=True)
+            print("wall, previews only:             ", time_page(path, second_pass="none"), flush=True)
+            print("wall, full meshes streamed after:", time_page(path, second_pass="full"), flush=True)
     finally:
         if args.keep is None:
             shutil.rmtree(folder, ignore_errors=True)

@@ -190,3 +190,33 @@ def test_wall_stone_candidates_and_terrain_render_offline(browser, twin_path, wr
         assert _changed(surveyed, difference) > 500  # another colouring of the same ground
         imageio.imwrite(screenshots / "terrain.png", difference.astype(np.uint8))
         assert not [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def test_previews_are_drawn_before_the_full_meshes_are_sent(browser, twin_path, monkeypatch):
+    """The first pass reaches the page alone: the server sends no full mesh before the page has
+    said (by answering a render request) that it has drawn the previews."""
+    from drystone.viewer.server import _Session
+
+    events: list[tuple[str, str]] = []
+    draw_group, wait_until_drawn = _Session._draw_group, _Session._wait_until_drawn
+
+    def recording_draw(self, name, group, *, second_pass):
+        events.append(("full" if second_pass else "preview", name))
+        return draw_group(self, name, group, second_pass=second_pass)
+
+    def recording_wait(self, **options):
+        drawn = wait_until_drawn(self, **options)
+        events.append(("drawn" if drawn else "no answer", ""))
+        return drawn
+
+    monkeypatch.setattr(_Session, "_draw_group", recording_draw)
+    monkeypatch.setattr(_Session, "_wait_until_drawn", recording_wait)
+    with _viewer(browser, twin_path, config=ViewerConfig(poll_s=60.0)) as (_, session):
+        kinds = [kind for kind, _ in events]
+        assert "drawn" in kinds, f"the page never acknowledged the first pass: {events}"
+        drawn = kinds.index("drawn")
+        assert {name for kind, name in events[:drawn] if kind == "preview"} >= {"refined-0", "placed-0", "planned-0"}
+        assert "full" not in kinds[:drawn]
+        full = [name for kind, name in events[drawn:] if kind == "full"]
+        assert set(full) == {name for kind, name in events[:drawn] if kind == "preview"}  # every group, once
+        assert session.second_done.is_set() and all(second for _, second in session._drawn.values())

@@ -9,6 +9,7 @@ import trimesh
 from drystone.errors import StorageError
 from drystone.twin.database import Inventory
 from drystone.viewer.meshes import MeshReader, RecordMeshes, preview_mesh
+from drystone.viewer.state import ViewerConfig
 
 
 def test_mesh_reader_returns_the_stored_meshes_only(tmp_path, make_stone):
@@ -40,3 +41,17 @@ def test_preview_is_a_coarse_copy_of_the_same_shape():
     small = (sphere.vertices[:4], np.array([[0, 1, 2], [0, 2, 3]]))
     assert preview_mesh(small, faces=120) is small  # nothing to decimate
     assert preview_mesh((sphere.vertices, sphere.faces), faces=0)[1].shape == sphere.faces.shape
+
+
+def test_the_default_first_pass_is_coarse_but_keeps_the_shape():
+    # The default preview is what a thousand-stone wall is first drawn with: a few dozen faces,
+    # and still the stone (a software renderer's frame time grows with the triangles drawn).
+    target = ViewerConfig().preview_faces
+    assert 30 <= target <= 100
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    vertices, faces = preview_mesh((sphere.vertices, sphere.faces), faces=target)
+    assert len(faces) <= 1.5 * target
+    coarse = trimesh.Trimesh(vertices, faces, process=False)
+    assert coarse.is_watertight
+    assert abs(coarse.volume / sphere.volume - 1.0) < 0.2  # the mass of the stone stays where it was
+    np.testing.assert_allclose(coarse.extents, sphere.extents, rtol=0.15)

@@ -7,8 +7,8 @@ distance field (about 0.4 MB of a 0.45 MB blob for a 4,000-face boulder). Decodi
 table's model `drystone.twin.schema.StoneRow`) and opens only the members it needs: a wall of a
 thousand stones is ready to draw in about a second instead of ten.
 
-The first pass of a wall draws `preview_mesh` decimations of the low-resolution meshes (about a
-hundred faces each): a thousand stones at the low resolution are about a million triangles, which
+The first pass of a wall draws `preview_mesh` decimations of the low-resolution meshes (about
+sixty faces each): a thousand stones at the low resolution are about a million triangles, which
 a software renderer (a machine without a GPU) needs seconds per frame for.
 
 `RecordMeshes` gives the same interface over any twin reader's ``get`` (slow, for in-memory fakes

@@ -14,7 +14,7 @@
 - the history: a step slider over the build's timeline;
 - terrain: the height maps of a landscaping run and their difference maps.
 
-Every wall is sent in two passes: first coarse previews (about 120 faces per stone, one mesh per
+Every wall is sent in two passes: first coarse previews (about 60-80 faces per stone, one mesh per
 few dozen stones of one colour), then, in the background, the full meshes replace them
 (`ViewerConfig.second_pass`), so a wall of a thousand stones is on screen in a few seconds. The viewer polls the twin every `ViewerConfig.poll_s` and redraws what changed; it
 never writes (SQLite files are opened read-only). The browser page and its JavaScript come from
@@ -538,7 +538,10 @@ class _Session:
     # --- drawing ----------------------------------------------------------------------------
     def _draw_all(self) -> None:
         try:
-            with self._lock:
+            # Atomic: the page gets the whole first pass in one go and renders it once. Sent
+            # piecemeal, each partial batch costs a frame, and a software renderer (a machine
+            # without a GPU) spends about half a second on each frame of a thousand-stone wall.
+            with self._lock, self.client.atomic():
                 self._draw_static()
                 generation = self._draw_stones(second_pass=False)
                 self._draw_candidates()
@@ -547,6 +550,8 @@ class _Session:
             self.client.flush()
             self.timings_s["first"] = time.perf_counter() - self._t0
             self.first_done.set()
+            if self.config.second_pass != "none":
+                self._wait_until_drawn()
             self._stream_second(generation)
             self.timings_s["second"] = time.perf_counter() - self._t0
             self.second_done.set()
@@ -554,6 +559,21 @@ class _Session:
             self.error = f"{type(exc).__name__}: {exc}"
             if not self.closed:
                 raise
+
+    def _wait_until_drawn(self, *, timeout_s: float = 30.0) -> bool:
+        """Wait until the page has drawn what it was sent; False when it did not say so within
+        ``timeout_s`` (a hidden tab does not draw) or has left.
+
+        The page answers a render request only after it has applied every message before it, so a
+        one-pixel render is the acknowledgement. Without it the second pass's first meshes reach
+        the page before it has drawn the previews, and the first frame waits for them."""
+        if self.closed:
+            return False
+        try:
+            self.client.get_render(1, 1, timeout=timeout_s)
+        except (TimeoutError, RuntimeError):  # hidden and not drawing, left, or could not capture: stream anyway
+            return False
+        return True
 
     def _draw_static(self) -> None:
         scene = self.client.scene
@@ -850,16 +870,21 @@ class _Session:
 
     # --- terrain ----------------------------------------------------------------------------
     def _draw_terrain(self) -> None:
-        import trimesh
-
-        from drystone.excavation.report import DIFFERENCE_RANGE_M
-        from drystone.viewer.terrain import DIFFERENCES, difference_summary, terrain_mesh
-
         with self._lock:
             self._remove("/terrain")
             maps = self.server.terrain
             if not maps or not hasattr(self, "terrain_layer"):
                 return
+            # Imported here, not above: a page without terrain does not wait for these.
+            import trimesh
+
+            from drystone.excavation.report import DIFFERENCE_RANGE_M
+            from drystone.viewer.terrain import (
+                DIFFERENCES,
+                difference_summary,
+                terrain_mesh,
+            )
+
             layers = list(maps)
             if list(self.terrain_layer.options) != layers:
                 self._set(self.terrain_layer, options=layers)

@@ -87,9 +87,11 @@ class ViewerConfig:
     """Height of the drawn search band above the rim (b of Eq. 3, `RimConfig.band_height_m`)."""
     poll_s: float = 1.0
     """How often the server looks for new records in the twin."""
-    preview_faces: int = 120
+    preview_faces: int = 60
     """Faces per stone in the first pass of a wall and in the drawn candidates (decimated from the
-    low-resolution mesh; 0: the low-resolution mesh itself)."""
+    low-resolution mesh; 0: the low-resolution mesh itself). A software renderer's frame time
+    grows with the triangles drawn: for a thousand-stone wall in headless Chromium (SwiftShader)
+    about 0.8 CPU-s per frame at 120 faces a stone, 0.5 at 30 (`benchmarks/viewer.py`)."""
     second_pass: str = "full"
     """What replaces the first pass, in the background, once it is drawn: ``"full"`` meshes,
     ``"low"``-resolution meshes, or ``"none"`` (keep the preview: for machines without a GPU,
