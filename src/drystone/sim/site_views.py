@@ -122,10 +122,10 @@ class MachineState:
 class SiteViewConfig:
     """Sensors, noise and the views of `observe_site`; the paper gives no figures, these follow the issue."""
 
-    lidar_beams: int = 64
-    """Beams (elevation steps) of each LiDAR."""
+    lidar_beams: int = 128
+    """Beams (elevation steps) of each LiDAR (a 128-beam sensor of the OS0-128 class)."""
     lidar_azimuth_steps: int = 1024
-    """Azimuth steps per sweep."""
+    """Azimuth steps per sweep (1024 per turn, one of such sensors' modes)."""
     lidar_vertical_fov_deg: tuple[float, float] = (-45.0, 15.0)
     """Elevation range of the beams, from the sensor's xy plane."""
     cabin_lidar_azimuth_fov_deg: float = 360.0
@@ -150,8 +150,9 @@ class SiteViewConfig:
     """Distance of the slew axis from the pile centre (issue: 4-7 m)."""
     facing_jitter_deg: float = 15.0
     """The base faces the pile within +-this; the cabin slews within +-this too."""
-    sweeps_per_view: tuple[int, int] = (1, 3)
-    """LiDAR sweeps between two images, inclusive range."""
+    sweeps_per_view: tuple[int, int] = (2, 3)
+    """LiDAR sweeps between two images, inclusive range (cabin, arm, cabin: the arm LiDAR, close
+    above the stones, always gets its sweep in)."""
     arm_raised_fraction: float = 0.5
     """Share of sweeps with the arm raised in front of the cabin LiDAR (self-points); the others
     have the arm folded low and to the side of the view."""

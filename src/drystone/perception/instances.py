@@ -1,0 +1,473 @@
+"""Instance-aware mapping: 2D stone masks carried into the 3D voxel map and fused over views.
+
+Paper, "Mapping and segmentation" (Fig. 6, C to F), one update per camera image:
+
+1. the LiDAR sweeps acquired since the previous image are integrated into the voxel map
+   (``perception.mapping``: self-seen points of the machine removed);
+2. returns are projected onto the current image plane with the believed poses (LiDAR odometry
+   and the calibrated camera-LiDAR extrinsics: ``SiteFrame.T_world_camera``). The paper projects
+   the new sweeps; by default we project the recent returns the map keeps, new ones included
+   (``InstanceMapConfig.project``: the LiDARs see much that the camera is not looking at);
+3. generalized hidden point removal from the camera centre discards the returns the camera cannot
+   see (``perception.visibility``; the camera and the LiDARs sit apart). Two tests of ours come
+   with it: returns behind the machine's own arm (its boxes from the kinematic state) and returns
+   behind the map's own surface (a z-buffer of its voxels) are hidden too;
+4. the 2D masks segment the visible returns: one 3D segment per mask;
+5. each stone instance already in the map takes its best-fitting segment of this view; the
+   assignment is one-to-one (Hungarian, on the voxel IoU between the segment and the part of the
+   instance that this view sees) and needs a minimum IoU; remaining segments start new instances;
+6. every visible return votes, weighted by its mask's score, for its instance in its voxel
+   (returns in no mask vote for background, returns on a mask's outline do not vote);
+7. graph-based label diffusion regularises the voxel labels (``perception.diffusion``).
+
+The result per instance (``StoneInstance``): its points, voxels, confidence and the history of its
+observations, the input of grasp planning. Figures (AP50, recall, time per frame, with and without
+hidden point removal and diffusion) come from ``benchmarks/perception.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drystone.errors import InputError
+from drystone.geometry.camera import pixel_indices, project
+from drystone.geometry.transforms import check_transform
+from drystone.perception.diffusion import DiffusionConfig, diffuse_voxel_map
+from drystone.perception.mapping import MappingConfig, VoxelMap, unpack_keys
+from drystone.perception.visibility import hidden_by_boxes, hidden_point_removal, splat_depth_image
+
+
+@dataclass(frozen=True, kw_only=True)
+class InstanceMapConfig:
+    """Parameters of the instance map; the two switches are the ablations of the acceptance test."""
+
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    project: str = "map"
+    """Which points are projected into each image: "sweeps", the returns of the sweeps acquired
+    since the previous image (the paper), or "map", the recent returns the map keeps in every voxel
+    (``MappingConfig.points_per_voxel``), the new sweeps included. "map" is our extension: a 360
+    degree cabin LiDAR and an arm LiDAR see much that the camera, looking elsewhere at that moment,
+    does not, and those returns would otherwise never be labelled; the stored returns of a stone
+    also occlude, for hidden point removal, what lies behind it. Measured on simulated piles in
+    benchmarks/perception.py."""
+    hidden_point_removal: bool = True
+    """Discard returns the camera cannot see before reading the masks (paper: "crucial")."""
+    machine_occlusion: bool = True
+    """Returns behind the machine's own body (its boxes at the time of the image, from the
+    kinematic state: the last sweep's ``self_boxes``, inflated by ``machine_occlusion_margin_m``)
+    are hidden. Self-seen returns are removed from the map, so hidden point removal cannot know that
+    the arm hangs in front of the camera; without this, everything behind it votes background."""
+    machine_occlusion_margin_m: float = 0.02
+    """Inflation of the body boxes for the occlusion test (the arm is 1.5-3 m from the camera,
+    where 2 cm are 3-6 pixels of a 640 x 480 image)."""
+    zbuffer_occlusion: bool = True
+    """After hidden point removal, also hide returns lying more than ``zbuffer_tolerance_m``
+    behind the map's own surface at their pixel (the map's voxels drawn as a z-buffer). Our
+    addition: hidden point removal needs the occluder's returns to be dense around the hidden
+    ones, and a stone seen sparsely by the cabin LiDAR lets returns of the stone behind it through
+    onto its mask."""
+    zbuffer_tolerance_m: float = 0.08
+    """Depth margin of the z-buffer test: 1.6 voxels (a voxel's splat at a grazing angle spans
+    more depth than its size). Measured on simulated piles: 0.05 m hid visible surface, 0.1 m
+    and more let the stone behind through again."""
+    hpr_kernel: str = "exponential"
+    """Kernel of generalized HPR: "exponential" or "spherical" (``perception.visibility``)."""
+    hpr_parameter: float | None = None
+    """The kernel's parameter; None: the documented default of ``perception.visibility``."""
+    hpr_cell_m: float | None = 0.02
+    """HPR runs on the means of cubes of this side (``hidden_point_removal(cell_m=...)``): about
+    2x faster on a frame of 55k returns for the same accuracy; None: on the raw returns."""
+    label_diffusion: bool = True
+    """Regularise labels by diffusion; off: each voxel takes the label with most votes."""
+    min_segment_points: int = 20
+    """Segments with fewer visible returns are ignored (a sliver of a mask on a distant stone)."""
+    min_segment_voxels: int = 3
+    """Segments covering fewer voxels are ignored."""
+    min_match_iou: float = 0.2
+    """Lowest voxel IoU between a segment and the visible part of an instance for them to be
+    associated; lower, the segment starts a new instance. The view-restricted IoU of a correct
+    pair is typically 0.5-0.9; 0.2 leaves room for pose error and partial masks."""
+    min_match_voxels: int = 3
+    """Fewest voxels a segment must share with an instance to be associated with it."""
+    boundary_ignore_px: int = 1
+    """Returns projecting within this many pixels of a mask's boundary do not vote: a boundary
+    pixel is part stone and part background, a return projects anywhere in it, and the
+    calibration error (0.3 degrees: 3 pixels at 640 x 480) shifts the projection; a distant stone
+    a dozen pixels across would get many background votes from its outline. 0: all vote.
+    Measured: 2 lowered AP50 on simulated piles (too few votes left on small stones)."""
+    background_vote: float = 0.5
+    """Weight of the background vote of a visible return that falls in no mask, relative to a
+    mask's score. Below 1 because most wrong background votes are on stones (returns near a
+    mask's outline, hidden ones let through), while a stone vote on terrain is rarer and diffusion
+    stops it at the concave crease where the stone meets the ground. Measured: 1.0 and 0.25 both
+    lower AP50 on simulated piles."""
+    dilation_rings: int = 2
+    """Diffusion updates voxels holding instance mass and this many rings of neighbours around
+    them (the rest of the terrain keeps its state, which saves the cost of large maps)."""
+    min_instance_voxels: int = 5
+    """Instances holding fewer voxels are not reported by ``instances()``."""
+
+    def __post_init__(self) -> None:
+        if self.project not in ("sweeps", "map"):
+            raise InputError(f"project must be 'sweeps' or 'map', got {self.project!r}")
+        if self.hpr_kernel not in ("exponential", "spherical"):
+            raise InputError(f"hpr_kernel must be 'exponential' or 'spherical', got {self.hpr_kernel!r}")
+        if self.min_segment_points < 1 or self.min_segment_voxels < 1 or self.min_instance_voxels < 1:
+            raise InputError("min_segment_points, min_segment_voxels and min_instance_voxels must be >= 1")
+        if not 0.0 < self.min_match_iou <= 1.0:
+            raise InputError(f"min_match_iou must be in (0, 1], got {self.min_match_iou}")
+        if not self.background_vote >= 0 or self.dilation_rings < 0 or self.boundary_ignore_px < 0:
+            raise InputError("background_vote, dilation_rings and boundary_ignore_px must be >= 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class StoneObservation:
+    """One view's evidence for an instance."""
+
+    frame_index: int
+    mask_index: int
+    """Index of the mask in that frame's segmentation."""
+    mask_score: float
+    segment_points: int
+    """Visible returns inside the mask."""
+    segment_voxels: int
+    overlap_iou: float
+    """Voxel IoU with the instance when associated (0 for the view that created the instance)."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class StoneInstance:
+    """A stone found in the map."""
+
+    id: int
+    """Instance id (>= 1; 0 is the background label)."""
+    points: np.ndarray
+    """(N, 3) world frame: the recent raw returns in the instance's voxels."""
+    voxels: np.ndarray
+    """(M, 3) int64 voxel indices; voxel ijk covers [ijk, ijk + 1) * voxel_size_m."""
+    voxel_size_m: float
+    confidence: float
+    """In [0, 1]: mean label probability of its voxels x mean mask score x n / (n + 1) for n
+    observations (one view is weaker evidence than several). Ranks instances for AP."""
+    observations: tuple[StoneObservation, ...]
+
+    @property
+    def voxel_centres(self) -> np.ndarray:
+        """(M, 3) world frame."""
+        return (self.voxels + 0.5) * self.voxel_size_m
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameReport:
+    """What one update did and how long it took."""
+
+    frame_index: int
+    points: int
+    """Returns integrated from this frame's sweeps."""
+    projected: int
+    """Points projected into the image (the sweeps' or the map's, see ``InstanceMapConfig.project``)."""
+    in_image: int
+    """Of those, the ones projecting inside the image in front of the camera."""
+    visible: int
+    """Of those, the ones the visibility tests kept (machine body, hidden point removal, z-buffer)."""
+    segments: int
+    matched: int
+    created: int
+    seconds: dict[str, float]
+    """Time per step: integrate, project, visibility, associate, vote, diffuse, total."""
+
+
+class InstanceMap:
+    """The voxel map with stone instances, updated one ``SiteFrame`` and ``Segmentation`` at a time."""
+
+    def __init__(self, config: InstanceMapConfig = InstanceMapConfig()) -> None:
+        self.config = config
+        self.voxel_map = VoxelMap(config.mapping)
+        self._observations: dict[int, list[StoneObservation]] = {}
+        self._next_id = 1
+        self._labels = np.zeros(0, dtype=np.int64)
+        self._confidence = np.zeros(0)
+        self.reports: list[FrameReport] = []
+
+    # ----- the update --------------------------------------------------------------------
+    def update(self, frame, segmentation, *, frame_index: int | None = None) -> FrameReport:
+        """Integrate ``frame.sweeps``, project them into ``frame.image`` with the believed
+        ``frame.T_world_camera``, segment them by ``segmentation`` (masks at the image's
+        resolution), associate, vote and diffuse (module docstring)."""
+        frame_index = len(self.reports) if frame_index is None else int(frame_index)
+        seconds: dict[str, float] = {}
+        start = clock = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            seconds[name] = now - clock
+            clock = now
+
+        intrinsics = frame.image.intrinsics
+        T_world_camera = check_transform(frame.T_world_camera, name="frame.T_world_camera")
+        masks = np.asarray(segmentation.masks, dtype=bool)
+        scores = np.asarray(segmentation.scores, dtype=float)
+        if masks.ndim != 3 or masks.shape[1:] != (intrinsics.height, intrinsics.width):
+            raise InputError(f"segmentation masks must be (K, {intrinsics.height}, {intrinsics.width}), got {masks.shape}")
+
+        vmap = self.voxel_map
+        integrated = [vmap.integrate(sweep) for sweep in frame.sweeps]
+        new_points = sum(len(s.points_world) for s in integrated)
+        if self.config.project == "map":
+            points, slots = vmap.points, vmap.point_voxels
+        else:
+            points = np.concatenate([s.points_world for s in integrated]) if integrated else np.zeros((0, 3))
+            slots = vmap.lookup(points)  # after every sweep's crop
+            known = slots >= 0
+            points, slots = points[known], slots[known]
+        lap("integrate")
+
+        uv, depth = project(intrinsics, T_world_camera, points)
+        row, col, inside = pixel_indices(intrinsics, uv, depth)
+        lap("project")
+
+        visible = inside.copy()
+        if self.config.machine_occlusion and frame.sweeps and len(frame.sweeps[-1].self_boxes) and inside.any():
+            visible[inside] = ~hidden_by_boxes(points[inside], T_world_camera[:3, 3], frame.sweeps[-1].self_boxes,
+                                               margin_m=self.config.machine_occlusion_margin_m)
+        if self.config.hidden_point_removal and visible.any():
+            visible[visible] = hidden_point_removal(points[visible], T_world_camera[:3, 3], kernel=self.config.hpr_kernel,
+                                                   parameter=self.config.hpr_parameter, cell_m=self.config.hpr_cell_m)
+        if self.config.zbuffer_occlusion and visible.any():
+            in_view = np.unique(slots[inside])
+            zbuffer = splat_depth_image(intrinsics, T_world_camera, vmap.means[in_view], vmap.config.voxel_size_m)
+            visible[visible] = depth[visible] <= zbuffer[row[visible], col[visible]] + self.config.zbuffer_tolerance_m
+        lap("visibility")
+
+        # Masks do not overlap in a Segmentation; should they, the higher score wins.
+        label_image = np.full(masks.shape[1:], -1, dtype=np.int64)
+        for k in np.argsort(scores, kind="stable"):
+            label_image[masks[k]] = k
+        mask_of_point = np.full(len(points), -1, dtype=np.int64)
+        mask_of_point[visible] = label_image[row[visible], col[visible]]
+        uncertain = np.zeros(len(points), dtype=bool)
+        if self.config.boundary_ignore_px:
+            band = boundary_band(label_image, self.config.boundary_ignore_px)
+            uncertain[visible] = band[row[visible], col[visible]]
+
+        current = self._current_labels()
+        visible_voxels = np.unique(slots[visible])
+        segments = self._segments(mask_of_point, slots, len(masks))
+        assignment, ious = self._associate(segments, current, visible_voxels)
+        lap("associate")
+
+        matched = created = 0
+        instance_of_mask = np.full(len(masks), -1, dtype=np.int64)
+        for s, (mask_index, segment_voxels, n_points) in enumerate(segments):
+            if assignment[s] >= 1:
+                instance_id, overlap = int(assignment[s]), float(ious[s])
+                matched += 1
+            else:
+                instance_id, overlap = self._next_id, 0.0
+                self._next_id += 1
+                self._observations[instance_id] = []
+                created += 1
+            instance_of_mask[mask_index] = instance_id
+            self._observations[instance_id].append(StoneObservation(
+                frame_index=frame_index, mask_index=int(mask_index), mask_score=float(scores[mask_index]),
+                segment_points=int(n_points), segment_voxels=len(segment_voxels), overlap_iou=overlap))
+
+        vmap.ensure_labels(self._next_id)
+        point_label = np.zeros(len(points), dtype=np.int64)  # background unless in a kept mask
+        weight = np.full(len(points), self.config.background_vote)
+        if len(masks):
+            in_mask = mask_of_point >= 0
+            point_label[in_mask] = instance_of_mask[mask_of_point[in_mask]]  # -1: its segment was too small
+            weight[in_mask] = scores[mask_of_point[in_mask]]
+        voting = visible & (point_label >= 0) & ~uncertain
+        n_labels = vmap.label_count
+        cell, inverse = np.unique(slots[voting] * n_labels + point_label[voting], return_inverse=True)
+        vmap.votes[cell // n_labels, cell % n_labels] += np.bincount(inverse.ravel(), weights=weight[voting]).astype(np.float32)
+        lap("vote")
+
+        self._labels, self._confidence = self._regularise()
+        lap("diffuse")
+        seconds["total"] = time.perf_counter() - start
+        report = FrameReport(frame_index=frame_index, points=new_points, projected=len(points), in_image=int(inside.sum()),
+                             visible=int(visible.sum()), segments=len(segments), matched=matched, created=created,
+                             seconds=seconds)
+        self.reports.append(report)
+        return report
+
+    def _segments(self, mask_of_point: np.ndarray, slots: np.ndarray, n_masks: int) -> list[tuple[int, np.ndarray, int]]:
+        """[(mask index, unique voxel slots, returns)] of the masks with enough visible returns."""
+        segments = []
+        in_mask = mask_of_point >= 0
+        if not in_mask.any():
+            return segments
+        order = np.argsort(mask_of_point[in_mask], kind="stable")
+        masks_sorted = mask_of_point[in_mask][order]
+        slots_sorted = slots[in_mask][order]
+        bounds = np.searchsorted(masks_sorted, np.arange(n_masks + 1))
+        for k in range(n_masks):
+            members = slots_sorted[bounds[k] : bounds[k + 1]]
+            if len(members) < self.config.min_segment_points:
+                continue
+            voxels = np.unique(members)
+            if len(voxels) >= self.config.min_segment_voxels:
+                segments.append((k, voxels, len(members)))
+        return segments
+
+    def _associate(self, segments, current: np.ndarray, visible_voxels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Instance id (or -1) and IoU per segment: for each instance, its best-fitting segment of this
+        view (one-to-one, maximum total IoU, at least ``min_match_iou`` and ``min_match_voxels``).
+
+        The IoU compares the segment's voxels that the map had already labelled with the
+        instance's voxels this view sees: voxels seen for the first time (the side of a stone that
+        a new pose reveals) carry no label yet and would only dilute it."""
+        from scipy.optimize import linear_sum_assignment
+
+        assignment = np.full(len(segments), -1, dtype=np.int64)
+        ious = np.zeros(len(segments))
+        if not segments or self._next_id <= 1:
+            return assignment, ious
+        n_labels = self._next_id
+        seen = current[visible_voxels]
+        visible_size = np.bincount(seen[seen >= 1], minlength=n_labels).astype(float)
+        iou = np.zeros((len(segments), n_labels))
+        for s, (_, voxels, _) in enumerate(segments):
+            labels = current[voxels]
+            known = float(np.sum(labels >= 0))
+            overlap = np.bincount(labels[labels >= 1], minlength=n_labels).astype(float)
+            union = known + visible_size - overlap
+            iou[s] = np.divide(overlap, union, out=np.zeros(n_labels), where=(union > 0) & (overlap >= self.config.min_match_voxels))
+        iou[:, 0] = 0.0
+        rows, cols = linear_sum_assignment(-iou)
+        good = iou[rows, cols] >= self.config.min_match_iou
+        assignment[rows[good]] = cols[good]
+        ious[rows[good]] = iou[rows[good], cols[good]]
+        return assignment, ious
+
+    def _current_labels(self) -> np.ndarray:
+        """(V,) label per voxel now (new voxels unlabelled): the diffused state, or the votes."""
+        source = self.voxel_map.label_state if self.config.label_diffusion else self.voxel_map.votes
+        if source.shape[1] == 0 or len(source) == 0:
+            return np.full(len(source), -1, dtype=np.int64)
+        best = source.argmax(axis=1)
+        return np.where(source[np.arange(len(source)), best] > 0, best, -1)
+
+    def _regularise(self) -> tuple[np.ndarray, np.ndarray]:
+        vmap = self.voxel_map
+        votes = vmap.votes
+        n = vmap.size
+        if n == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        if not self.config.label_diffusion:
+            total = votes.sum(axis=1)
+            best = votes.argmax(axis=1)
+            confidence = np.divide(votes[np.arange(n), best], total, out=np.zeros(n), where=total > 0)
+            labels = np.where(total > 0, best, -1)
+            vmap.label_state[:] = votes / np.maximum(total, 1e-12)[:, None]
+            return labels.astype(np.int64), confidence
+        mass = votes[:, 1:].sum(axis=1) + vmap.label_state[:, 1:].sum(axis=1)
+        active = mass > 0
+        for _ in range(self.config.dilation_rings):
+            _, j, _ = vmap.neighbour_pairs(1, slots=np.flatnonzero(active))
+            active[j] = True
+        result = diffuse_voxel_map(vmap, active=active, config=self.config.diffusion)
+        return result.labels, result.confidence
+
+    # ----- results -----------------------------------------------------------------------
+    @property
+    def voxel_labels(self) -> np.ndarray:
+        """(V,) int64 the label of each voxel of ``voxel_map`` after the last update (0 background,
+        k >= 1 instance k, -1 unlabelled)."""
+        return self._labels
+
+    @property
+    def voxel_confidence(self) -> np.ndarray:
+        """(V,) the probability of that label."""
+        return self._confidence
+
+    def instances(self) -> list[StoneInstance]:
+        """The stone instances holding at least ``min_instance_voxels`` voxels, by id."""
+        labels, confidence = self._labels, self._confidence
+        vmap = self.voxel_map
+        if len(labels) == 0:
+            return []
+        sizes = np.bincount(labels[labels >= 1], minlength=self._next_id)
+        mean_confidence = np.bincount(labels[labels >= 1], weights=confidence[labels >= 1], minlength=self._next_id)
+        point_label = labels[vmap.point_voxels] if len(vmap.point_voxels) else np.zeros(0, dtype=np.int64)
+        keys = vmap.keys
+        result = []
+        for instance_id in range(1, self._next_id):
+            if sizes[instance_id] < self.config.min_instance_voxels:
+                continue
+            observations = tuple(self._observations.get(instance_id, ()))
+            n_obs = len(observations)
+            score = float(np.mean([o.mask_score for o in observations])) if observations else 0.0
+            value = mean_confidence[instance_id] / sizes[instance_id] * score * n_obs / (n_obs + 1.0)
+            result.append(StoneInstance(
+                id=instance_id, points=vmap.points[point_label == instance_id].copy(),
+                voxels=unpack_keys(keys[labels == instance_id]), voxel_size_m=vmap.config.voxel_size_m,
+                confidence=float(np.clip(value, 0.0, 1.0)), observations=observations))
+        return result
+
+    def to_ply(self, path: str | os.PathLike) -> str:
+        """Write the map's raw points as binary PLY coloured by instance (terrain grey, unlabelled
+        dark grey), atomically; returns the path."""
+        from drystone.geometry.io import atomic_write_bytes
+
+        vmap = self.voxel_map
+        points = vmap.points
+        labels = self._labels[vmap.point_voxels] if len(self._labels) else np.full(len(points), -1)
+        colours = np.empty((len(points), 3), dtype=np.uint8)
+        colours[labels == 0] = (150, 150, 150)
+        colours[labels < 0] = (60, 60, 60)
+        stone = labels >= 1
+        colours[stone] = instance_colours(labels[stone])
+        header = ("ply\nformat binary_little_endian 1.0\n"
+                  f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\n"
+                  "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+        record = np.zeros(len(points), dtype=[("xyz", "<f8", 3), ("rgb", "u1", 3)])
+        record["xyz"], record["rgb"] = points, colours
+        return str(atomic_write_bytes(path, header.encode() + record.tobytes()))
+
+
+def boundary_band(label_image: np.ndarray, width_px: int) -> np.ndarray:
+    """(H, W) bool: pixels within ``width_px`` pixels (8-neighbourhood steps) of a pixel with a
+    different label."""
+    band = np.zeros(label_image.shape, dtype=bool)
+    for axis in (0, 1):
+        differs = np.diff(label_image, axis=axis) != 0
+        if axis == 0:
+            band[:-1] |= differs
+            band[1:] |= differs
+        else:
+            band[:, :-1] |= differs
+            band[:, 1:] |= differs
+    for _ in range(width_px - 1):
+        grown = band.copy()
+        grown[1:] |= band[:-1]
+        grown[:-1] |= band[1:]
+        grown[:, 1:] |= grown[:, :-1].copy()
+        grown[:, :-1] |= grown[:, 1:].copy()
+        band = grown
+    return band
+
+
+def instance_colours(ids: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 distinct, saturated colours for instance ids (golden-ratio hue steps)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    hue = (ids * 0.618033988749895) % 1.0
+    h6 = hue * 6.0
+    x = 1.0 - np.abs(h6 % 2.0 - 1.0)
+    sector = np.floor(h6).astype(int) % 6
+    rgb = np.zeros((len(ids), 3))
+    table = [(1, 0, 2), (0, 1, 2), (2, 1, 0), (2, 0, 1), (0, 2, 1), (1, 2, 0)]  # which channel: 1 -> full, 0 -> x, 2 -> none
+    for s, (r, g, b) in enumerate(table):
+        pick = sector == s
+        for channel, kind in enumerate((r, g, b)):
+            rgb[pick, channel] = 1.0 if kind == 1 else (x[pick] if kind == 0 else 0.0)
+    return (40 + 215 * rgb).astype(np.uint8)
