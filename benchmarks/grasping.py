@@ -7,7 +7,7 @@ Grasping (paper, "Grasp planning": physical success 82.2 %; goal here >= 90 % in
 ``--generated`` stones from `drystone.sim.stones.generate_stone` (I = 0.4-1.0 m, all forms) and
 ``--real`` scanned stones of /work/shared/data/stones-stonepacking3d (centimetres, scaled x5.5 to
 boulders of 0.5-1.9 m; skipped when the folder is absent) are each dropped from a random
-orientation onto flat ground and settled in MuJoCo. The map holds ``--views`` partial views (the cabin
+orientation onto flat ground and settled in MuJoCo (then held still in the grasp model: `settle_stone`). The map holds ``--views`` partial views (the cabin
 LiDAR 5 m away and 3.5 m up at a random azimuth, the others 4 m away, 3 m up, spread around):
 points on the surface visible from each (Embree rays), 5 mm range noise, 2.5 cm apart, with the
 visible ground around; the underside stays unseen. Normals come from the cloud (PCA), the
@@ -24,6 +24,18 @@ settled from a random orientation 3 m away. `plan_pick_and_place` plans (approac
 prints the share that needs a reorientation and how many plans were found, and executes every
 grasp of a found plan in MuJoCo at its pick pose (for a reorientation: the turning grasp, then
 the placement grasp at the settled intermediate pose).
+
+Measured here (2 shared cores, seed 11, default arguments): before the changes of issue 10's
+second pass 67.5 % first attempt, 85.0 % within 3 (failures over 62 grasps: slip_in_hold 16,
+collision 9, dropped 3); after them 92.5 % and 97.5 % (over 45 grasps: slip_in_hold 4,
+dropped 2); planning time per grasp median 2.3 s before, 3.3 s after (1.2x on the same views,
+interleaved). Pick and place over this run and one with ``--generated 0 --real 0``: plans
+11/12 before, 10/12 after; executed grasps held 11/16 before, 11/12 after. The changes: the
+grasp simulation's impratio 10 -> 100 (torsional creep below the friction limit), the stone
+held still in the grasp model before planning (rocking stones counted as collisions), the ground
+hidden behind the stone filled in, grasps slid onto the centroid along the jaw width, the
+collision test reaching as far as the centring moves the jaws (a jaw went 3 cm into the ground
+on tilted grasps), the ``cannot_hold`` test and a heavier ``holding`` cost term.
 
 Convex parts for MuJoCo: coacd of each mesh decimated to 1,500 faces (cached under ``--cache``,
 default ~/.cache/drystone/grasping), or with ``--hulls`` each stone's hull.
@@ -184,7 +196,16 @@ def _settle(body, rng, ground, xy=(0.0, 0.0)):
     lowest = min(float(transform_points(make_transform(R), part)[:, 2].min()) for part in body.convex_parts)
     T = make_transform(R, [xy[0], xy[1], 0.02 - lowest])
     with PhysicsWorld.from_height_field(ground, [], config=PhysicsConfig(max_time_s=5.0)) as world:
-        return world.settle([body.with_pose(T)]).T_world_body_final[0]
+        T = world.settle([body.with_pose(T)]).T_world_body_final[0]
+    return _still(body, T, ground)
+
+
+def _still(body, T, ground):
+    """Where the stone is still in the grasp model (a stone at rest for the settling engine may
+    still rock there: planned on the rocking pose, a grasp misses)."""
+    from drystone.sim.grasp_sim import SimGripper, settle_stone
+
+    return settle_stone(body.with_pose(T), ground, gripper=SimGripper.from_config(HEAP.gripper))
 
 
 def partial_view(vertices_world, faces, sensor, rng, *, spacing_m=0.025, noise_m=0.005, ground_radius_m=2.0):
@@ -306,7 +327,8 @@ def _settle_at(body, T, ground):
     lowest = min(float(transform_points(T, part)[:, 2].min()) for part in body.convex_parts)
     T[2, 3] += 0.02 - lowest
     with PhysicsWorld.from_height_field(ground, [], config=PhysicsConfig(max_time_s=5.0)) as world:
-        return world.settle([body.with_pose(T)]).T_world_body_final[0]
+        T = world.settle([body.with_pose(T)]).T_world_body_final[0]
+    return _still(body, T, ground)
 
 
 def _pick_and_place(args, rng, sim_config):

@@ -1,5 +1,7 @@
 """Truths of grasp sampling: boxes are held across opposite faces, never across an edge pair;
-no grasp reaches into the ground; force closure of point contacts; partial-view estimates."""
+no grasp reaches into the ground; force closure of point contacts; partial-view estimates; the
+gravity torque the jaws must resist through the scan; grasps centred on the centroid; the ground
+hidden behind a stone is not planned into."""
 
 from __future__ import annotations
 
@@ -21,6 +23,8 @@ from drystone.grasping.grasp import (
     evaluate_grasp,
     force_closure,
     grasp_distance,
+    hidden_ground,
+    hold_torque_nm,
     plan_segment_grasps,
     sample_grasps,
 )
@@ -188,3 +192,92 @@ def test_the_centroid_estimate_is_not_pulled_toward_a_densely_seen_side(rng):
     points = np.vstack([top, side])
     assert points.mean(axis=0)[0] > 0.3  # the plain mean leans toward the dense side
     assert estimate_centroid(points, ground_z_m=0.0) == pytest.approx([0.0, 0.0, 0.2], abs=0.01)
+
+
+def test_the_hold_torque_is_the_closed_form_of_the_tilted_spin():
+    m, g = 1000.0, 9.81
+    T = make_transform(None, [0.0, 0.0, 1.0])  # from above, closing along world y
+    # the centroid straight below the closing line: no torque at the grasp, m g d sin(40) tilted
+    below = [0.0, 0.0, 0.8]
+    assert hold_torque_nm(T, np.zeros(3), below, m) == pytest.approx(m * g * 0.2 * math.sin(math.radians(40.0)))
+    assert hold_torque_nm(T, np.zeros(3), below, m, scan_tilt_deg=0.0) == pytest.approx(0.0, abs=1e-9)
+    # beside it along the jaw width: the full lever m g d already at the grasp
+    assert hold_torque_nm(T, np.zeros(3), [0.1, 0.0, 1.0], m) == pytest.approx(m * g * 0.1)
+    # an offset at 63 deg from EE x: the worst tilt is the largest one
+    d = np.array([0.1, 0.0, -0.2])
+    worst = m * g * (0.1 * math.cos(math.radians(40.0)) + 0.2 * math.sin(math.radians(40.0)))
+    assert hold_torque_nm(T, np.zeros(3), T[:3, 3] + d, m) == pytest.approx(worst)
+    # an offset along the closing axis itself twists nothing
+    assert hold_torque_nm(T, np.zeros(3), [0.0, 0.3, 1.0], m) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_heavy_stone_held_far_from_its_centroid_cannot_be_held(rng):
+    gripper, config = GripperConfig(), GraspConfig()
+    base = box_target(rng)
+    # from above across the short width, the jaws 0.3 m along x from the centroid
+    T = make_transform(None, [0.3, 0.0, SIZE[2] - 0.5 * gripper.jaw_height_m + 0.03])
+    capacity = 2 * (2 / 3) * MU * gripper.closing_force_n * config.holding_radius_m
+    for mass, holds in ((0.3 * capacity / (9.81 * 0.3), True), (2.0 * capacity / (9.81 * 0.3), False)):
+        target = GraspTarget(points_world=base.points_world, normals_world=base.normals_world,
+                             centroid_world=base.centroid_world, obstacles_world=base.obstacles_world, mass_kg=mass)
+        check = evaluate_grasp(T, 0.7, target)
+        assert check.ok is holds and check.reason == ("" if holds else "cannot_hold")
+    # the same heavy stone held across its centroid is fine
+    centred = make_transform(None, [0.0, 0.0, T[2, 3]])
+    assert evaluate_grasp(centred, 0.7, target).ok
+
+
+def test_grasps_slide_along_the_jaw_width_onto_the_centroid(rng):
+    target = box_target(rng)
+    found = sample_grasps(target, rng=rng, config=GraspConfig(sample_count=40))
+    from_above = [grasp for grasp in found.grasps if grasp.T_world_ee[2, 2] > 0.99]
+    assert from_above
+    for grasp in from_above:  # the pads' middle, EE x = 0, lies on the centroid
+        offset = (target.centroid_world - grasp.T_world_ee[:3, 3]) @ grasp.T_world_ee[:3, 0]
+        assert abs(offset) < 1e-6
+    # without the slide they lie wherever the sample points were
+    spread = sample_grasps(target, rng=rng, config=GraspConfig(sample_count=40, centre_on_centroid=False))
+    offsets = [abs((target.centroid_world - g.T_world_ee[:3, 3]) @ g.T_world_ee[:3, 0]) for g in spread.grasps
+               if g.T_world_ee[2, 2] > 0.99]
+    assert max(offsets) > 0.05
+
+
+def test_the_ground_hidden_behind_a_stone_is_filled_in_and_seen_ground_is_not(rng):
+    target = box_target(rng)
+    ground = target.obstacles_world
+    shadow = (ground[:, 0] > 0.4) & (ground[:, 0] < 1.0) & (np.abs(ground[:, 1]) < 0.5)  # behind the box along +x
+    filled = hidden_ground(target.points_world, ground[~shadow], ground_z_m=0.0, spacing_m=0.05)
+    assert len(filled) and np.all(filled[:, 2] == 0.0)
+    inside = (filled[:, 0] > 0.5) & (filled[:, 0] < 0.9) & (np.abs(filled[:, 1]) < 0.4)
+    assert np.count_nonzero(inside) >= 0.8 * (0.4 / 0.05) * (0.8 / 0.05)  # the shadow is covered
+    # nothing is added where the ground or the stone was seen
+    assert not np.any((np.abs(filled[:, 0]) < 0.3) & (np.abs(filled[:, 1]) < 0.2))
+    assert not np.any(filled[:, 0] < -0.5)
+    with pytest.raises(InputError, match="spacing_m"):
+        hidden_ground(target.points_world, ground, ground_z_m=0.0, spacing_m=0.0)
+
+
+
+def test_no_grasp_on_a_tilted_slab_reaches_into_the_ground(rng):
+    # a 1.0 x 0.6 x 0.3 m slab leaning 25 deg with its low edge on the ground: grasps from its top
+    # face are tilted, and centring them on the slab along a tilted closing axis moves a jaw
+    # toward the ground after the descent: it must stay clear all the same
+    size = np.array([1.0, 0.6, 0.3])
+    mesh = trimesh.creation.box(size)
+    mesh.apply_transform(make_transform(rotation_about_axis([0.0, 1.0, 0.0], math.radians(25.0))))
+    mesh.apply_translation([0.0, 0.0, -mesh.vertices[:, 2].min()])
+    points, normals, _ = sample_surface(mesh.vertices, mesh.faces, 4000, rng=rng)
+    seen = normals[:, 2] > -0.5
+    xs = np.arange(-2.0, 2.0, 0.04)
+    grid = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)
+    target = GraspTarget(points_world=points[seen], normals_world=normals[seen], centroid_world=mesh.centroid,
+                         obstacles_world=np.column_stack([grid, np.zeros(len(grid))]))
+    found = sample_grasps(target, rng=rng, config=GraspConfig(sample_count=40))
+    assert sum(grasp.T_world_ee[2, 2] < 0.95 for grasp in found.grasps) >= 5  # tilted grasps exist
+    margin = GraspConfig().collision_margin_m
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    for grasp in found.grasps:
+        centres, half = gripper_boxes(GripperConfig(), grasp.opening_m)
+        for centre, h in zip(centres, half):
+            corners = (centre + signs * h) @ grasp.T_world_ee[:3, :3].T + grasp.T_world_ee[:3, 3]
+            assert corners[:, 2].min() >= margin - 0.02  # the ground grid is 4 cm: within half a cell

@@ -12,8 +12,10 @@ task-specific heuristic cost".
 Here, per sample point s with outward normal n and minimal-curvature axis a (the eigenvector of
 the smallest eigenvalue of the neighbouring normals' scatter, GPD's frame), the gripper's EE frame
 (`drystone.grasping.gripper`) gets z = n (it approaches along -n), its jaw width x along a and
-the closing axis y = z cross x; `GraspConfig.rotations` turns x and y about n as well. For each
-opening the gripper descends along -n from far away until its palm or a jaw first comes within
+the closing axis y = z cross x; `GraspConfig.rotations` turns x and y about n as well. The frame
+then slides along its x axis until the pads' middle lies on the (estimated) centroid
+(``centre_on_centroid``): the closing line passes through it and the stone is not pinched by the
+pads' corners. For each opening the gripper descends along -n from far away until its palm or a jaw first comes within
 ``collision_margin_m`` of a point of the object or the obstacles: the descent is one maximum over
 the points under the boxes' footprints, no stepping. It is then moved along its closing axis so
 that both jaws are equally far from the object and touch it at the same time (an asymmetric
@@ -25,7 +27,11 @@ the jaws where they close), ``no_contact`` (too few object points between the ja
 width outside the opening range), ``not_antipodal`` (no contact on a jaw whose surface normal
 lies within the friction cone of that jaw's closing direction: the two-finger condition of
 Nguyen 1988; it rejects pinches across an edge or a wedge), ``no_force_closure`` (the friction
-cone wrenches of the antipodal contacts about the centroid do not positively span R^6) and
+cone wrenches of the antipodal contacts about the centroid do not positively span R^6),
+``cannot_hold`` (with a known or estimated mass: the largest gravity torque about the closing
+axis at the grasp pose and through the scan's tilt and spin, `hold_torque_nm`, times
+``hold_safety_factor`` exceeds the jaws' twist resistance 2 (2/3) mu F r, or the weight exceeds
+2 mu F; force closure says a grasp can resist every wrench, not that the squeeze suffices) and
 ``unreachable`` (`drystone.grasping.gripper.reach`).
 
 Contact model: a point contact with Coulomb friction at each object point on a jaw's contact
@@ -38,8 +44,8 @@ of a linear program's ~8 ms); `Grasp.closure_margin` is the smallest 1 / sum(lam
 Ranking (the "task-specific heuristic cost", lower is better), each term in [0, 1] times its
 weight in `GraspConfig`: ``centring`` (distance from the centroid to the closing line through the
 contact patches' centre, over the stone's half size: off-centre grasps twist in the jaws),
-``holding`` (that offset's gravity torque m g d over what the jaws hold against a twist,
-2 mu F ``holding_radius_m``; 0 when the mass is unknown: heavy stones must be held centred),
+``holding`` (the ratio that ``cannot_hold`` tests, times the safety factor: in [0, 1] for valid
+grasps; 0 when the mass is unknown: heavy stones must be held centred),
 ``contact_area`` (1 - the smaller jaw's contact patch area over a quarter of the pad area),
 ``from_above`` ((1 - z_ee . up) / 2: the arm works best from above), ``clearance`` (1 - the
 distance of the obstacles from the gripper over ``clearance_reference_m``) and ``wrist_effort``
@@ -67,7 +73,7 @@ from drystone.grasping.gripper import (
     reach,
 )
 
-REJECTIONS = ("collision", "no_contact", "not_antipodal", "no_force_closure", "unreachable")
+REJECTIONS = ("collision", "no_contact", "not_antipodal", "no_force_closure", "cannot_hold", "unreachable")
 """Names under which `sample_grasps` counts rejected hypotheses, in the order they are tested."""
 COST_TERMS = ("centring", "holding", "contact_area", "from_above", "clearance", "wrist_effort")
 """The terms of the ranking cost (module docstring)."""
@@ -100,11 +106,31 @@ class GraspConfig:
     """Edges of the linearised friction cone at each contact."""
     weight_centring: float = 3.0
     """Weight of the ``centring`` cost term."""
-    weight_holding: float = 3.0
-    """Weight of the ``holding`` cost term."""
+    weight_holding: float = 6.0
+    """Weight of the ``holding`` cost term (raised from 3: in simulation the gravity torque about
+    the closing axis predicted a slip in the hand better than any other term)."""
     holding_radius_m: float = 0.05
-    """Lever arm of the jaws' grip against a twist: the gravity torque the two jaws resist is
-    taken as 2 mu F times this (a contact patch of about 7 cm radius)."""
+    """Radius r of each jaw's contact patch: the two jaws resist a twist about the closing axis
+    with 2 (2/3) mu F r (Coulomb friction under uniform pressure on a disc; the simulation's
+    torsional friction, `drystone.sim.grasp_sim.SimGripper.torsional_friction_m`, is the same
+    2/3 mu r)."""
+    hold_safety_factor: float = 2.0
+    """``cannot_hold``: the largest gravity torque about the closing axis, at the grasp pose and
+    through the scan (tilted by ``scan_tilt_deg``, spun a whole turn), times this must stay
+    within what the jaws resist (``holding_radius_m``); only when the mass is known or estimated.
+    2 leaves room for the partial view's centroid error (centimetres) and the jaws touching a
+    convex stone at single points; 4 left heavy elongated stones without any grasp."""
+    scan_tilt_deg: float = 40.0
+    """Tilt of the EE z axis from vertical while the stone spins for its scan (paper, "Scanning";
+    `drystone.sim.grasp_sim.GraspSimConfig.tilt_deg`)."""
+    hidden_ground_spacing_m: float = 0.05
+    """`plan_segment_grasps`: the ground the sensors did not see around the segment (shadowed by
+    the stone, within the gripper's reach of it) is filled in at the ground height with points
+    this far apart, so that no jaw is planned into it; 0 turns the fill off."""
+    centre_on_centroid: bool = True
+    """Slide each hypothesis along the jaw width (EE x) so that the pads centre on the centroid
+    before the descent: the closing line then passes through it and the pads' middle, not their
+    corners, touches the stone (not when `sample_grasps` is given ``candidates``)."""
     weight_contact_area: float = 0.5
     """Weight of the ``contact_area`` cost term."""
     weight_from_above: float = 0.5
@@ -123,11 +149,15 @@ class GraspConfig:
                 raise InputError(f"{name} must be a positive integer, got {value!r}")
         if not (isinstance(self.friction_cone_edges, int) and self.friction_cone_edges >= 3):
             raise InputError(f"friction_cone_edges must be an integer >= 3, got {self.friction_cone_edges!r}")
-        for name in ("collision_margin_m", "contact_tolerance_m", "weight_centring", "weight_holding", "weight_contact_area",
+        for name in ("collision_margin_m", "contact_tolerance_m", "hidden_ground_spacing_m", "weight_centring", "weight_holding", "weight_contact_area",
                      "weight_from_above", "weight_clearance", "weight_wrist_effort"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be >= 0, got {value!r}")
+        if not (math.isfinite(self.hold_safety_factor) and self.hold_safety_factor > 0):
+            raise InputError(f"hold_safety_factor must be positive, got {self.hold_safety_factor!r}")
+        if not 0 <= self.scan_tilt_deg < 90:
+            raise InputError(f"scan_tilt_deg must be in [0, 90), got {self.scan_tilt_deg!r}")
         if not (self.clearance_reference_m > 0 and self.holding_radius_m > 0):
             raise InputError(f"clearance_reference_m and holding_radius_m must be positive, got "
                              f"{self.clearance_reference_m}, {self.holding_radius_m}")
@@ -476,10 +506,14 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
                             cone_edges=config.friction_cone_edges, length_m=max(target.half_size_m, 1e-3))
     if closure <= 0:
         return GraspCheck(ok=False, reason="no_force_closure", grasp=None)
+    patches_ee = [object_ee[c] for c in chosen]
+    hold = _hold_ratio(T, patches_ee, target, g, config)
+    if hold * config.hold_safety_factor > 1.0:
+        return GraspCheck(ok=False, reason="cannot_hold", grasp=None)
     if arm is not None and not reach(T, arm, T_world_base).ok:
         return GraspCheck(ok=False, reason="unreachable", grasp=None)
 
-    terms = _cost_terms(T, opening_m, object_ee, obstacles_ee, [object_ee[c] for c in chosen], target, g, config, arm)
+    terms = _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, g, config, arm, hold)
     weights = config.weights()
     cost = float(sum(weights[name] * terms[name] for name in COST_TERMS))
     grasp = Grasp(T_world_ee=T, opening_m=float(opening_m), width_m=width, contacts_world=contacts,
@@ -488,16 +522,50 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
     return GraspCheck(ok=True, reason="", grasp=grasp)
 
 
-def _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, gripper, config, arm) -> dict[str, float]:
+def hold_torque_nm(T_world_ee: np.ndarray, line_point_ee: np.ndarray, centroid_world: np.ndarray, mass_kg: float, *,
+                   scan_tilt_deg: float = 40.0) -> float:
+    """The largest gravity torque (N m) about the jaws' closing axis (EE y through
+    ``line_point_ee`` (3,), EE frame) on a stone of ``mass_kg`` with its centroid at
+    ``centroid_world`` (3,): at the grasp pose ``T_world_ee`` (4, 4), and through the lift, the
+    tilt of EE z to ``scan_tilt_deg`` from vertical and a whole turn about EE z (paper, "Scanning").
+
+    With the centroid offset d = (d_x, d_z) from the closing line (EE x, z) and gravity g at
+    angle t from -EE z, the torque is m g (d_z sin t cos phi + d_x cos t) at spin angle phi: its
+    largest magnitude for tilts 0..T is m g |d| when the offset's angle atan(|d_z| / |d_x|) <= T,
+    else m g (|d_x| cos T + |d_z| sin T).
+    """
+    T = check_transform(T_world_ee, name="T_world_ee")
+    d = (np.asarray(centroid_world, dtype=float) - T[:3, 3]) @ T[:3, :3] - np.asarray(line_point_ee, dtype=float)
+    dx, dz = abs(float(d[0])), abs(float(d[2]))
+    weight = float(mass_kg) * GRAVITY_M_S2
+    gravity_ee = T[:3, :3].T @ np.array([0.0, 0.0, -weight])
+    at_grasp = abs(float(d[2] * gravity_ee[0] - d[0] * gravity_ee[2]))
+    tilt = math.radians(scan_tilt_deg)
+    scan = math.hypot(dx, dz) if math.atan2(dz, dx) <= tilt else dx * math.cos(tilt) + dz * math.sin(tilt)
+    return max(at_grasp, weight * scan)
+
+
+def _hold_ratio(T, patches_ee, target: GraspTarget, gripper: GripperConfig, config: GraspConfig) -> float:
+    """What holding the stone takes over what the jaws give: the larger of the gravity torque
+    about the closing axis (`hold_torque_nm`) over 2 (2/3) mu F r and the weight over 2 mu F;
+    0 when the mass is unknown."""
+    if target.mass_kg is None:
+        return 0.0
+    centre = np.mean([p.mean(axis=0) for p in patches_ee], axis=0)
+    torque = hold_torque_nm(T, centre, target.centroid_world, target.mass_kg, scan_tilt_deg=config.scan_tilt_deg)
+    squeeze = gripper.friction_coefficient * gripper.closing_force_n
+    twist_capacity = 2 * (2.0 / 3.0) * squeeze * config.holding_radius_m
+    return max(torque / twist_capacity, target.mass_kg * GRAVITY_M_S2 / (2 * squeeze))
+
+
+def _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, gripper, config, arm,
+                hold: float) -> dict[str, float]:
     size = max(target.half_size_m, 1e-3)
     centroid_ee = (target.centroid_world - T[:3, 3]) @ T[:3, :3]
     centre = np.mean([p.mean(axis=0) for p in patches_ee], axis=0)
     offset_m = math.hypot(centroid_ee[0] - centre[0], centroid_ee[2] - centre[2])
     centring = min(1.0, offset_m / size)
-    holding = 0.0
-    if target.mass_kg is not None:
-        capacity = 2 * gripper.friction_coefficient * gripper.closing_force_n * config.holding_radius_m
-        holding = min(1.0, target.mass_kg * GRAVITY_M_S2 * offset_m / capacity)
+    holding = min(1.0, hold * config.hold_safety_factor)
     pad_area = gripper.jaw_width_m * gripper.jaw_height_m
     areas = [_patch_area(p[:, [0, 2]]) for p in patches_ee]
     contact_area = 1.0 - min(1.0, min(areas) / (0.25 * pad_area))
@@ -581,7 +649,8 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                   T_world_base: np.ndarray | None = None, keep: int | None = None,
                   candidates: np.ndarray | None = None) -> GraspSet:
     """Valid grasps on ``target``, ranked (module docstring); ``keep`` caps how many come back;
-    ``candidates`` (indices into the target's points) restricts where sample points may lie."""
+    ``candidates`` (indices into the target's points) restricts where sample points may lie (and
+    then the grasps stay at them: no slide onto the centroid)."""
     start = time.perf_counter()
     pool = np.arange(len(target.points_world)) if candidates is None else np.asarray(candidates, dtype=np.int64)
     count = min(config.sample_count, len(pool))
@@ -594,17 +663,30 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                               gripper.jaw_height_m + gripper.palm_height_m, 0.5 * max(gripper.palm_width_m,
                                                                                        gripper.jaw_width_m))
     half_x = 0.5 * max(gripper.palm_width_m, gripper.jaw_width_m) + config.collision_margin_m + 1e-6
-    half_y = 0.5 * gripper.max_opening_m + gripper.jaw_thickness_m + config.collision_margin_m + 1e-6
+    # the centring along EE y (`_evaluate`) moves the jaws by up to half the opening after the descent
+    half_y = gripper.max_opening_m + gripper.jaw_thickness_m + config.collision_margin_m + 1e-6
     rejected = {name: 0 for name in REJECTIONS}
     grasps: list[Grasp] = []
     hypotheses = 0
+    # a caller that restricts the sample points (a reorientation grasp on the mid-plane) wants the
+    # grasps there: no slide
+    slide_onto_centroid = config.centre_on_centroid and candidates is None
     for s, point_index in enumerate(sample_index):
         point = target.points_world[point_index]
-        near = np.asarray(tree.query_ball_point(point, 2 * reach_radius + config.collision_margin_m), dtype=np.int64)
+        # the gripper lies within reach_radius of its origin, which is within reach_radius (the slide
+        # onto the centroid, clipped) plus the descent of the sample point, and then moves by up to
+        # half the opening when it is centred on the object
+        near = np.asarray(tree.query_ball_point(point, 2 * reach_radius + 0.5 * gripper.max_opening_m
+                                                + config.collision_margin_m), dtype=np.int64)
         is_object = near < n_object
         for r in range(config.rotations):
             R = frames[s, r]
-            local = (everything[near] - point) @ R
+            origin = point
+            if slide_onto_centroid:
+                # along the jaw width onto the centroid (within the neighbourhood queried above)
+                slide = float(np.clip((target.centroid_world - point) @ R[:, 0], -reach_radius, reach_radius))
+                origin = point + slide * R[:, 0]
+            local = (everything[near] - origin) @ R
             # only points within the gripper's widest footprint can touch it
             footprint = ((np.abs(local[:, 0]) <= half_x) & (np.abs(local[:, 1]) <= half_y))
             local, local_object, local_near = local[footprint], is_object[footprint], near[footprint]
@@ -614,7 +696,7 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                 shift = np.array([0.0, 0.0, height])
                 T = np.eye(4)
                 T[:3, :3] = R
-                T[:3, 3] = point + R @ shift
+                T[:3, 3] = origin + R @ shift
                 check = _evaluate(T, float(opening), local[local_object] - shift, local_near[local_object],
                                   local[~local_object] - shift, target, gripper, config, arm, T_world_base,
                                   centre=True)
@@ -637,7 +719,8 @@ def plan_segment_grasps(points_world: np.ndarray, obstacles_world: np.ndarray, *
                         T_world_base: np.ndarray | None = None, keep: int | None = None) -> GraspSet:
     """Grasps on a segmented stone instance before its scan (paper, Fig. 6G): the one call for a
     cloud from perception. points_world (N, 3) the segment, obstacles_world (M, 3) the rest of the
-    map near it (ground, other stones); normals from `estimate_normals` toward ``viewpoint`` unless
+    map near it (ground, other stones; the ground it hides is filled in, `hidden_ground`, unless
+    ``config.hidden_ground_spacing_m`` is 0); normals from `estimate_normals` toward ``viewpoint`` unless
     given; the centroid and mass from `estimate_centroid` and `estimate_mass_kg` with ``ground_z_m`` (default: the lowest obstacle
     point within the segment's footprint, else the segment's lowest point) unless ``centroid_world``
     (3,) and ``mass_kg`` are given (known stones). A failed execution is
@@ -655,9 +738,33 @@ def plan_segment_grasps(points_world: np.ndarray, obstacles_world: np.ndarray, *
         centroid_world = estimate_centroid(points, ground_z_m=ground_z_m)
     if mass_kg is None:
         mass_kg = estimate_mass_kg(points, ground_z_m=ground_z_m)
+    if config.hidden_ground_spacing_m > 0:
+        obstacles = np.vstack([obstacles, hidden_ground(points, obstacles, ground_z_m=ground_z_m, gripper=gripper,
+                                                        spacing_m=config.hidden_ground_spacing_m)])
     target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid_world,
                          obstacles_world=obstacles, mass_kg=mass_kg)
     return sample_grasps(target, rng=rng, gripper=gripper, config=config, arm=arm, T_world_base=T_world_base, keep=keep)
+
+
+def hidden_ground(points_world: np.ndarray, obstacles_world: np.ndarray, *, ground_z_m: float,
+                  gripper: GripperConfig = _GRIPPER, spacing_m: float = 0.05) -> np.ndarray:
+    """(K, 3) points at ``ground_z_m`` on a ``spacing_m`` grid over the segment's footprint grown
+    by the gripper's half span (half the widest opening, a jaw and the palm's half width), where
+    no point of the segment or of the map (obstacles_world, (M, 3)) lies within 1.5 cells in
+    (x, y): the ground hidden behind the stone from the sensors, assumed at the ground height."""
+    points = _points(points_world, "points_world")
+    obstacles = _points(obstacles_world, "obstacles_world")
+    if not (math.isfinite(spacing_m) and spacing_m > 0):
+        raise InputError(f"spacing_m must be positive, got {spacing_m!r}")
+    grow = 0.5 * gripper.max_opening_m + gripper.jaw_thickness_m + 0.5 * max(gripper.palm_width_m, gripper.jaw_width_m)
+    lower, upper = points[:, :2].min(axis=0) - grow, points[:, :2].max(axis=0) + grow
+    xs = np.arange(lower[0], upper[0] + 1e-9, spacing_m)
+    ys = np.arange(lower[1], upper[1] + 1e-9, spacing_m)
+    grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    seen = np.vstack([points, obstacles])[:, :2]
+    distance, _ = cKDTree(seen).query(grid, distance_upper_bound=1.5 * spacing_m)
+    hidden = grid[~np.isfinite(distance)]
+    return np.column_stack([hidden, np.full(len(hidden), float(ground_z_m))])
 
 
 def grasp_distance(T_stone_ee_a: np.ndarray, T_stone_ee_b: np.ndarray, *, length_m: float = 0.5) -> float:
@@ -685,6 +792,8 @@ __all__ = [
     "force_closure",
     "grasp_distance",
     "grasp_frames",
+    "hidden_ground",
+    "hold_torque_nm",
     "plan_segment_grasps",
     "sample_grasps",
 ]

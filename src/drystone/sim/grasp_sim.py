@@ -18,10 +18,14 @@ palm on top of the jaws). ``sim`` does not import ``grasping``: the gripper come
 
 Phases and the failure each can end in (`FAILURES`):
 
-1. settle: the stone rests on the ground for ``settle_time_s``, the open hand held back by
-   ``approach_distance_m`` along EE z;
+1. settle: the stone rests on the ground for ``settle_time_s`` and then until it is still
+   (``rest_speed_m_s``, ``rest_angular_speed_rad_s``; at most ``settle_max_time_s``), the open
+   hand held back by ``approach_distance_m`` along EE z. A stone settled by another engine may
+   still rock here (different contact model): `settle_stone` gives the pose at which this
+   model holds it still, the pose to plan on;
 2. approach along -EE z to the grasp pose: ``collision`` when the palm or a jaw presses on the
-   ground, a static body or the stone, or the stone is pushed by more than ``collision_shift_m``;
+   ground, a static body or the stone, or the stone is pushed by more than ``collision_shift_m``
+   while the hand touches it;
 3. close at ``closing_speed_m_s`` per jaw, then hold ``hold_time_s``: when both jaws do not
    touch the stone at the end, ``wedge_pushed_out`` if the stone moved out of the jaws' mouth
    (along -EE z) by more than ``wedge_out_m``, else ``slip_on_closure``;
@@ -35,7 +39,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -97,7 +101,15 @@ class GraspSimConfig:
     timestep_s: float = 0.002
     """Integration step (stiffer than the settling checks' 4 ms: jaws squeeze at tens of kN)."""
     settle_time_s: float = 0.5
-    """The stone rests this long before the approach."""
+    """The stone rests at least this long before the approach."""
+    settle_max_time_s: float = 5.0
+    """... and then until it is still, for at most this long in all."""
+    rest_speed_m_s: float = 0.005
+    """Still: the stone's centroid slower than this (as `drystone.sim.physics.PhysicsConfig`)..."""
+    rest_angular_speed_rad_s: float = 0.02
+    """... and it turns slower than this..."""
+    rest_time_s: float = 0.2
+    """... for this long without a break (a rocking stone is slow only at its turning points)."""
     approach_distance_m: float = 0.3
     """The hand starts this far back along EE z from the grasp pose."""
     approach_speed_m_s: float = 0.3
@@ -133,17 +145,23 @@ class GraspSimConfig:
     """Time constant of the soft weld that makes the hand follow the commanded pose."""
     noslip_iterations: int = 5
     """MuJoCo's no-slip solver iterations (0: off; 5 stops the creep, at about 1.5x the cost)."""
+    impratio: float = 100.0
+    """MuJoCo's ratio of frictional to normal constraint impedance (elliptic cones). At 10 a
+    squeezed stone turned in the jaws at about 1 deg/s under a quarter of the torsional friction
+    limit (soft-constraint creep the no-slip pass does not remove: 25 deg over a scan); at 100
+    it sticks (3.6 deg on the same grasp), and a twist past the limit still slips."""
     control_interval_s: float = 0.01
     """The hand's pose and the jaw targets are updated this often (steps in between run in C)."""
 
     def __post_init__(self) -> None:
         for name in ("timestep_s", "approach_speed_m_s", "closing_speed_m_s", "tilt_time_s", "angular_velocity_rad_s",
-                     "collision_force_n", "collision_shift_m", "wedge_out_m", "slip_translation_m",
-                     "slip_rotation_deg", "control_interval_s", "hand_mass_kg", "weld_time_constant_s"):
+                     "collision_force_n", "collision_shift_m", "wedge_out_m", "rest_speed_m_s",
+                     "rest_angular_speed_rad_s", "slip_translation_m",
+                     "slip_rotation_deg", "control_interval_s", "hand_mass_kg", "weld_time_constant_s", "impratio"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be positive, got {value!r}")
-        for name in ("settle_time_s", "approach_distance_m", "hold_time_s", "lift_height_m", "spin_angle_rad"):
+        for name in ("settle_time_s", "settle_max_time_s", "rest_time_s", "approach_distance_m", "hold_time_s", "lift_height_m", "spin_angle_rad"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be >= 0, got {value!r}")
@@ -196,12 +214,12 @@ def simulate_grasp(body: RigidBody, T_world_ee: np.ndarray, opening_m: float, gr
     start = T_ee.copy()
     start[:3, 3] += config.approach_distance_m * z_axis
     run.set_hand(start, teleport=True)
-    run.hold(config.settle_time_s, start)
+    run.settle(start)
     T_settled = run.stone_pose()
 
     # 2. approach
-    jaw_ground = run.approach(start, T_ee, config.approach_distance_m / config.approach_speed_m_s)
-    shift = float(np.linalg.norm(run.stone_pose()[:3, 3] - T_settled[:3, 3]))
+    jaw_ground, touched = run.approach(start, T_ee, config.approach_distance_m / config.approach_speed_m_s)
+    shift = float(np.linalg.norm(run.stone_pose()[:3, 3] - T_settled[:3, 3])) if touched else 0.0
     if jaw_ground > config.collision_force_n or shift > config.collision_shift_m:
         return run.outcome(False, "collision", "approach", T_settled)
 
@@ -246,6 +264,7 @@ class _Run:
         self.opening = opening_m
         self.chunk = max(1, round(config.control_interval_s / model.opt.timestep))
         self.stone_qpos = model.jnt_qposadr[model.joint("stone").id]
+        self.stone_dof = model.jnt_dofadr[model.joint("stone").id]
         self.hand_qpos = model.jnt_qposadr[model.joint("hand").id]
         self.jaw_qpos = np.array([model.jnt_qposadr[model.joint(n).id] for n in ("jaw_minus", "jaw_plus")])
         self.jaw_geoms = {model.geom("jaw_minus").id, model.geom("jaw_plus").id}
@@ -282,21 +301,46 @@ class _Run:
         for _ in range(self._count(seconds) if seconds > 0 else 0):
             self.step()
 
+    def settle(self, T: np.ndarray) -> None:
+        """Hold the hand at ``T`` for the settle time, then until the stone is still (at most the
+        settle limit)."""
+        config = self.config
+        self.hold(config.settle_time_s, T)
+        dt = self.chunk * self.model.opt.timestep
+        elapsed = self._count(config.settle_time_s) * dt if config.settle_time_s > 0 else 0.0
+        still = 0.0
+        while elapsed < config.settle_max_time_s and still < config.rest_time_s:
+            self.step()
+            elapsed += dt
+            still = still + dt if self.stone_still() else 0.0
+
+    def stone_still(self) -> bool:
+        velocity = self.data.qvel[self.stone_dof:self.stone_dof + 6]
+        return bool(np.linalg.norm(velocity[:3]) < self.config.rest_speed_m_s
+                    and np.linalg.norm(velocity[3:]) < self.config.rest_angular_speed_rad_s)
+
     def move(self, T_from: np.ndarray, T_to: np.ndarray, seconds: float) -> None:
         n = self._count(seconds)
         for i in range(1, n + 1):
             self.set_hand(_interpolate(T_from, T_to, i / n))
             self.step()
 
-    def approach(self, T_from: np.ndarray, T_to: np.ndarray, seconds: float) -> float:
-        """Move and return the largest normal force of the hand on anything (`hand_force`)."""
+    def approach(self, T_from: np.ndarray, T_to: np.ndarray, seconds: float) -> tuple[float, bool]:
+        """Move; return the largest normal force of the hand on anything (`hand_force`) and
+        whether the hand touched the stone on the way."""
         n = self._count(seconds)
-        worst = 0.0
+        worst, touched = 0.0, False
         for i in range(1, n + 1):
             self.set_hand(_interpolate(T_from, T_to, i / n))
             self.step()
             worst = max(worst, self.hand_force())
-        return worst
+            touched = touched or self.hand_touches_stone()
+        return worst, touched
+
+    def hand_touches_stone(self) -> bool:
+        return any((g1 in self.hand_geoms and self.model.geom_bodyid[g2] == self.stone_body)
+                   or (g2 in self.hand_geoms and self.model.geom_bodyid[g1] == self.stone_body)
+                   for g1, g2, _ in self._contacts())
 
     def close(self, T: np.ndarray, seconds: float) -> None:
         self.set_hand(T)
@@ -365,6 +409,27 @@ class _Run:
                             simulated_s=self.steps * self.model.opt.timestep, T_world_stone_final=self.stone_pose())
 
 
+def settle_stone(body: RigidBody, ground: HeightField, *, gripper: SimGripper = SimGripper(),
+                 static_bodies: Sequence[RigidBody] = (), config: GraspSimConfig = GraspSimConfig()) -> np.ndarray:
+    """(4, 4) the pose at which ``body``, released at its pose on ``ground`` among
+    ``static_bodies``, is still in this grasp model (the open hand far above it): the pose a map
+    of the resting stone shows and grasps are planned on (module docstring, phase 1)."""
+    import mujoco
+
+    if not isinstance(body, RigidBody):
+        raise InputError(f"body must be a RigidBody, got {type(body).__name__}")
+    opening = 1.0
+    model = _build_model(mujoco, body, opening, ground, tuple(static_bodies), gripper, config)
+    data = mujoco.MjData(model)
+    run = _Run(mujoco, model, data, replace(config, settle_time_s=max(config.settle_time_s, config.control_interval_s)),
+               opening)
+    far = np.eye(4)
+    far[:3, 3] = body.T_world_body[:3, 3] + [0.0, 0.0, 50.0]
+    run.set_hand(far, teleport=True)
+    run.settle(far)
+    return run.stone_pose()
+
+
 def _interpolate(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
     """Pose a fraction ``s`` of the way from T_a to T_b (straight line, rotation about one axis)."""
     R_rel = T_a[:3, :3].T @ T_b[:3, :3]
@@ -412,7 +477,7 @@ def _build_model(mujoco, body: RigidBody, opening_m: float, ground: HeightField,
     spec.option.gravity = [0.0, 0.0, -GRAVITY_M_S2]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    spec.option.impratio = 10.0
+    spec.option.impratio = config.impratio
     # Soft contacts let a squeezed stone creep under a steady load (mm/s: centimetres over a
     # revolution); the no-slip post-pass removes that creep from the frictional forces.
     spec.option.noslip_iterations = config.noslip_iterations
@@ -498,4 +563,4 @@ def _build_model(mujoco, body: RigidBody, opening_m: float, ground: HeightField,
         raise InputError(f"MuJoCo rejected the grasp model: {error}") from None
 
 
-__all__ = ["FAILURES", "GraspOutcome", "GraspSimConfig", "SimGripper", "simulate_grasp"]
+__all__ = ["FAILURES", "GraspOutcome", "GraspSimConfig", "SimGripper", "settle_stone", "simulate_grasp"]
