@@ -136,3 +136,27 @@ def test_build_then_report_and_probe(tmp_path, capsys):
     assert "probed" in capsys.readouterr().out
     with Inventory(db) as inventory:
         assert [e.kind for e in inventory.events(1)].count("probe") >= 2  # one from the report, one from probe
+
+
+def test_perceive_a_scattered_site_with_the_truth_masks(tmp_path, capsys):
+    out = tmp_path / "perceived"
+    assert main(["perceive", "--site", "scatter", "--stones", "6", "--views", "2", "--oracle", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "instances for 6 stones" in printed
+    figures = json.loads((out / "metrics.json").read_text())
+    assert figures["stones"] == 6 and figures["frames"] == 2
+    # scattered stones seen with perfect masks: most are found, and found instances are mostly right
+    assert figures["metrics"]["recall"] >= 0.5 and figures["metrics"]["precision"] >= 0.5
+    assert (out / "instances.ply").read_bytes().startswith(b"ply") and (out / "frames.png").is_file()
+    assert main(["perceive", "--site", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+
+
+def test_segment_dataset_then_evaluate_the_shipped_model(tmp_path, capsys):
+    data = tmp_path / "renders"
+    assert main(["segment", "dataset", str(data), "--count", "2", "--seed", "5", "--size", "160x120",
+                 "--views-per-pile", "2"]) == 0
+    assert len(list(data.glob("*.npz"))) == 2 and (data / "dataset.json").is_file()
+    capsys.readouterr()
+    assert main(["segment", "evaluate", str(data), "--json", str(tmp_path / "eval.json")]) == 0
+    figures = json.loads((tmp_path / "eval.json").read_text())
+    assert 0.0 <= figures["precision"] <= 1.0 and 0.0 <= figures["recall"] <= 1.0

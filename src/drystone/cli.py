@@ -158,6 +158,7 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
                                  planner_passes=args.passes or defaults.get("passes", 2),
                                  simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations, execution=execution,
                                  grasp_planning=not getattr(args, "stand_in_grasp", False),
+                                 finding=getattr(args, "finding", None) or defaults.get("finding", "perception"),
                                  site_folder=str(Path(args.import_folder).resolve()) if getattr(args, "import_folder", None) else None,
                                  site_units=getattr(args, "units", None), site_scale=getattr(args, "scale", 1.0))
             supply = f"the meshes in {config.site_folder}" if config.site_folder else f"{config.site_stones} generated site stones"
@@ -237,6 +238,53 @@ def cmd_classifier(args: argparse.Namespace) -> int:
         console.print(f"train: {train.summary()}\ntest (held-out walls): {test.summary()}")
         return 0
     console.print(training.evaluate_from_directory(args.dir, model=args.model, labels_csv=args.labels).summary())
+    return 0
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    from drystone.perception import segment_training
+
+    if args.segment == "dataset":
+        from drystone.sim.camera import render_dataset
+        from drystone.sim.piles import load_stone_meshes
+
+        width, height = (int(v) for v in args.size.lower().split("x"))
+        render_dataset(args.dir, args.count, seed=args.seed, image_size=(width, height), views_per_pile=args.views_per_pile,
+                       machine_fraction=args.machine_fraction,
+                       meshes=load_stone_meshes(args.real_stones, units=args.units, scale=args.scale) if args.real_stones else None)
+        return 0
+    return {"train": segment_training.segment_train_command, "evaluate": segment_training.segment_evaluate_command,
+            "finetune": segment_training.segment_finetune_command}[args.segment](args)
+
+
+def cmd_perceive(args: argparse.Namespace) -> int:
+    from drystone.perception.instances import InstanceMapConfig
+    from drystone.perception.simulated import SimulatedSiteConfig, perceive_simulated_site, write_outputs
+
+    console = _console()
+    folder = None if args.site in ("pile", "scatter") else str(Path(args.site))
+    if folder is not None and not Path(folder).is_dir():
+        raise DrystoneError(f"--site must be pile, scatter or a folder of stone meshes; {folder} is none of these")
+    config = SimulatedSiteConfig(n_stones=args.stones, layout="scatter" if args.site == "scatter" else "pile", seed=args.seed,
+                                 views=args.views, meshes_folder=folder, units=args.units, scale=args.scale, oracle=args.oracle,
+                                 mapping=InstanceMapConfig(hidden_point_removal=not args.no_hpr, label_diffusion=not args.no_diffusion))
+    segmenter = None
+    if args.model and not args.oracle:
+        from drystone.perception.segment2d import StoneSegmenter
+
+        segmenter = StoneSegmenter.load(args.model)
+
+    def progress(stage: str, figures: dict) -> None:
+        shown = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items())
+        console.print(f"{stage}: {shown}")
+
+    result = perceive_simulated_site(config, segmenter=segmenter, progress=progress)
+    paths = write_outputs(result, args.out)
+    m = result.metrics
+    console.print(f"{m.predicted} instances for {len(result.pile.stones)} stones: AP50 {m.ap50:.2f}, precision {m.precision:.2f}, "
+                  f"recall {m.recall:.2f} ({m.recall_visible:.2f} of the {m.visible} more than 30 % visible), mean IoU "
+                  f"{m.mean_iou:.2f}; {result.seconds['per_frame']:.2f} s per frame")
+    console.print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
 
 
@@ -617,6 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")
         p.add_argument("--passes", type=int, choices=(1, 2), default=None, help="registration+physics passes (2; demo 1)")
         p.add_argument("--perfect-scan", action="store_true", help="digitize from the true meshes instead of simulated scans")
+        p.add_argument("--finding", choices=("perception", "truth"), default=None,
+                       help="find site stones with the perception pipeline (default) or by the simulation's truth")
         p.add_argument("--stand-in-grasp", action="store_true",
                        help="pick with the stand-in grasp that always holds, instead of planned grasps executed in MuJoCo")
         p.add_argument("--position-error", type=float, default=None,
@@ -656,6 +706,55 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--labels", help="CSV of candidate_id,0|1: your own labels")
     for sub in (dataset, train, evaluate):
         sub.set_defaults(func=cmd_classifier)
+    segment = commands.add_parser("segment", help="the 2D stone segmenter: dataset, train, evaluate, finetune") \
+        .add_subparsers(dest="segment", required=True)
+    seg_dataset = segment.add_parser("dataset", help="render simulated stone piles with per-pixel instance truth (resumable)")
+    seg_dataset.add_argument("dir")
+    seg_dataset.add_argument("--count", type=int, default=600)
+    seg_dataset.add_argument("--seed", type=int, default=1)
+    seg_dataset.add_argument("--size", default="320x240", help="WIDTHxHEIGHT (default 320x240)")
+    seg_dataset.add_argument("--views-per-pile", type=int, default=8)
+    seg_dataset.add_argument("--machine-fraction", type=float, default=0.0, help="share of views from the cabin, the arm in sight")
+    seg_dataset.add_argument("--real-stones", default=None, help="folder of stone meshes to pile instead of generated ones")
+    seg_dataset.add_argument("--units", default="cm", help="units of --real-stones (default cm)")
+    seg_dataset.add_argument("--scale", type=float, default=5.0, help="scale of --real-stones (default 5: boulders)")
+    seg_train = segment.add_parser("train", help="train a new segmenter on a folder of .npz renders (checkpoints as it goes)")
+    seg_train.add_argument("dir")
+    seg_train.add_argument("--out", required=True, help="the model file to write")
+    seg_train.add_argument("--test", default=None, help="held-out folder of .npz to evaluate on afterwards")
+    seg_train.add_argument("--max-samples", type=int, default=None)
+    seg_evaluate = segment.add_parser("evaluate", help="mask precision, recall, AP50 at IoU 0.5 on a folder of .npz")
+    seg_evaluate.add_argument("dir")
+    seg_evaluate.add_argument("--model", default=None, help="model file (default: the shipped one)")
+    seg_evaluate.add_argument("--min-area", type=int, default=None, help="true stones under this many pixels are ignored")
+    seg_evaluate.add_argument("--json", default=None, help="also write the figures to this file")
+    seg_finetune = segment.add_parser("finetune", help="fine-tune on your own labelled images (COCO instance JSON)")
+    seg_finetune.add_argument("coco")
+    seg_finetune.add_argument("images", help="folder of the images the JSON names")
+    seg_finetune.add_argument("--out", required=True)
+    seg_finetune.add_argument("--model", default=None, help="model to start from (default: the shipped one)")
+    seg_finetune.add_argument("--mix", default=None, help="folder of .npz renders to mix in")
+    for sub in (seg_train, seg_finetune):
+        sub.add_argument("--minutes", type=float, default=None)
+        sub.add_argument("--steps", type=int, default=None)
+        sub.add_argument("--threads", type=int, default=None)
+        sub.add_argument("--seed", type=int, default=None)
+    for sub in (seg_dataset, seg_train, seg_evaluate, seg_finetune):
+        sub.set_defaults(func=cmd_segment)
+    perceive_command = commands.add_parser("perceive", help="find the stones of a simulated site: camera masks to a 3D instance map")
+    perceive_command.add_argument("--site", default="pile",
+                                  help='"pile" (heaped, default), "scatter", or a folder of stone meshes to pile (see --units, --scale)')
+    perceive_command.add_argument("--stones", type=int, default=25, help="stones on the site (default 25)")
+    perceive_command.add_argument("--views", type=int, default=4, help="machine poses it is observed from (default 4)")
+    perceive_command.add_argument("--seed", type=int, default=0)
+    perceive_command.add_argument("--units", default="cm", help="units of the --site meshes (default cm)")
+    perceive_command.add_argument("--scale", type=float, default=5.0, help="scale of the --site meshes (default 5: boulders)")
+    perceive_command.add_argument("--model", help="segmenter weights (default: the shipped model)")
+    perceive_command.add_argument("--oracle", action="store_true", help="segment with the truth masks (the 3D stage's upper bound)")
+    perceive_command.add_argument("--no-hpr", action="store_true", help="without hidden point removal")
+    perceive_command.add_argument("--no-diffusion", action="store_true", help="without label diffusion")
+    perceive_command.add_argument("--out", default="drystone-perceive", help="folder for instances.ply, metrics.json, frames.png")
+    perceive_command.set_defaults(func=cmd_perceive)
     view = with_db(commands.add_parser("view", help="web viewer of the twin: wall, candidates, inventory, history, terrain"))
     view.add_argument("--terrain", metavar="DIR", help="folder of height maps (drystone excavate --out; survey/design maps too)")
     view.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from drystone.construction.finding import perception_finder, true_segment_finder
 from drystone.construction.handling import (
     HandlingConfig,
     HandlingResult,
@@ -80,6 +81,9 @@ from drystone.sim.stones import StoneGeneratorConfig
 from drystone.stones.record import Stone
 from drystone.twin.database import Inventory
 from drystone.twin.records import EventRecord, PlacementRecord
+
+FINDINGS = ("perception", "truth")
+"""How site stones are found (BuildConfig.finding)."""
 
 Progress = Callable[[str, dict[str, Any]], None]
 """progress(what, figures): what in ("inventory", "reached", "planning", "planned", "placed", "finished")."""
@@ -140,6 +144,10 @@ class BuildConfig:
     """Plan every pick's grasps and execute them in MuJoCo (`drystone.construction.handling`): at
     the site on the stone's map segment, and from the stock area into the wall with pick and place
     (reorientation when needed). Off: the stand-in grasp, which always holds (faster, for tests)."""
+    finding: str = "perception"
+    """How a site stone's map segment is found for its grasp (`drystone.construction.finding`):
+    "perception" (the learned camera masks fused into a 3D instance map) or "truth" (the site
+    LiDAR's returns labelled by the simulation: faster, the upper bound). Used with grasp_planning."""
     grasp_attempts: int = 3
     """Grasp plans tried per pick; each failed execution starts a fresh plan (paper: "the grasp
     planner started afresh"). A stone none holds stays on the site, or in the inventory."""
@@ -156,6 +164,8 @@ class BuildConfig:
             raise InputError(f"stone_size_range_m must be 0 < low <= high, got {self.stone_size_range_m}")
         if self.planner_passes not in (1, 2) or self.planner_seeds < 1 or self.planner_top < 1:
             raise InputError("planner_passes must be 1 or 2, planner_seeds and planner_top >= 1")
+        if self.finding not in FINDINGS:
+            raise InputError(f"finding must be one of {FINDINGS}, got {self.finding!r}")
         if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1:
             raise InputError("max_attempts_per_stone, max_iterations, release_attempts and grasp_attempts must be >= 1")
 
@@ -276,6 +286,7 @@ class _Loop:
             e.stone_id: (np.asarray(e.detail["T_stored_refined"]), np.asarray(e.detail["T_stored_settled"]))
             for e in events if e.kind == "inventory" and e.stone_id and "T_stored_refined" in e.detail}
         self.handling = HandlingConfig(attempts=self.config.grasp_attempts) if self.config.grasp_planning else None
+        self._finder = None
         self.lidar = SiteLidarConfig()
         self.refinement = RefinementConfig()
         self.started = time.perf_counter()
@@ -406,8 +417,13 @@ class _Loop:
             self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
             store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
                          lidar=self.lidar, refinement=self.refinement, workers=self.workers,
-                         simulated_scan=self.config.simulated_scan, handling=self.handling,
+                         simulated_scan=self.config.simulated_scan, handling=self.handling, finder=self.finder(),
                          on_stored=self.stored, on_not_picked=self.not_picked_at)
+
+    def finder(self):
+        if self._finder is None and self.handling is not None:
+            self._finder = perception_finder() if self.config.finding == "perception" else true_segment_finder(self.lidar)
+        return self._finder
 
     def stored(self, item: StoredStone) -> None:
         stone = item.stone

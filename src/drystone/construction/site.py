@@ -5,8 +5,9 @@ to the ground for storage, with their pose refined by the LiDAR map upon release
 inventory holds 20 to 40 stones.
 
 What is simulated and what stands in (named so in every stone's provenance and in the report):
-- **Finding stones**: the site LiDAR maps each stone where it lies; its segment of the map is
-  the true one (the simulation's labels of the returns) unless a perception finder is given.
+- **Finding stones** (`drystone.construction.finding`): the site LiDAR maps each stone where it
+  lies; its segment of the map comes from the perception pipeline (camera masks projected into a
+  3D instance map) or, for tests and as the upper bound, from the simulation's labels.
 - **Picking**: with a `HandlingConfig`, grasps are planned on that segment and executed in MuJoCo
   (`drystone.construction.handling`), retried on failure; a stone no grasp holds stays on the
   site. Without one, the simple stand-in grasp of `drystone.sim.inhand_scan` (always holds).
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from drystone.construction.finding import SiteFinder, true_segment_finder
 from drystone.construction.handling import HandlingConfig, pick_from_site
 from drystone.construction.refinement import RefinementConfig, refine_pose
 from drystone.errors import InputError
@@ -139,44 +141,6 @@ def _digitize_site_stone(job) -> tuple[Stone, object]:
     truth = digitization_error(result.stone, transform_points(scan.T_ee_stone, site_stone.vertices), site_stone.faces,
                                rng=np.random.default_rng(seed))
     return result.stone, truth
-
-
-@dataclass(frozen=True, kw_only=True, eq=False)
-class FoundStone:
-    """A stone as the machine finds it on the site: its segment of the map, and the rest of the map around it."""
-
-    segment_world: np.ndarray
-    """(N, 3) map points of the stone."""
-    obstacles_world: np.ndarray
-    """(M, 3) map points of everything else near it (ground, other stones)."""
-    viewpoint: np.ndarray
-    """(3,) a sensor position that saw the segment (normals are oriented toward it)."""
-    detail: dict
-    """How it was found (for the stone's provenance)."""
-
-
-SiteFinder = Callable[[Sequence[tuple[np.ndarray, np.ndarray]], int, np.random.Generator], FoundStone | None]
-"""``finder(meshes, target, rng)``: the world meshes of the site around a stone (the ground
-first), which of them is the stone to pick, and a generator; returns the stone as found, or None
-when it was not found."""
-
-
-def true_segment_finder(lidar: SiteLidarConfig = SiteLidarConfig()) -> SiteFinder:
-    """Map the stone with the site LiDAR and take its returns by the simulation's truth (no perception)."""
-
-    def find(meshes, target, rng):
-        vertices = meshes[target][0]
-        centre = vertices.mean(axis=0)
-        sensors = sensor_positions(centre, across=np.array([0.0, -1.0, 0.0]), config=lidar)
-        radius = float(np.linalg.norm(vertices - centre, axis=1).max()) + 0.5
-        scan = scan_region(meshes, sensors, centre, radius, rng=rng, config=lidar)
-        on_stone = scan.mesh_index == target
-        if on_stone.sum() < 4:
-            return None
-        return FoundStone(segment_world=scan.points[on_stone], obstacles_world=scan.points[~on_stone],
-                          viewpoint=sensors[0], detail={"finding": "true site segment of the LiDAR map (no perception)"})
-
-    return find
 
 
 def stock_slot(index: int, wall: WallTarget, *, spacing_m: float = 2.5, per_row: int = 8) -> np.ndarray:
