@@ -5,12 +5,13 @@ site map does not find is left on the site and logged."""
 import numpy as np
 import pytest
 
+from drystone.construction.finding import true_segment_finder
 from drystone.construction.handling import (
     HandlingConfig,
     pick_for_placement,
     pick_from_site,
 )
-from drystone.construction.site import site_batch, store_stones, true_segment_finder
+from drystone.construction.site import site_batch, store_stones
 from drystone.geometry.transforms import make_transform, transform_points
 from drystone.planning.scene import Scene
 from drystone.planning.wall import example_wall
