@@ -92,6 +92,13 @@ def main() -> None:
               f"mean {result.iterations.mean():.1f} iterations; stops: "
               + ", ".join(f"{name} {stops[name]}" for name in STOP_REASONS if stops[name]))
         print(f"        physics {simulated:.1f} s ({1000 * simulated * args.workers / count:.2f} ms/drop/core)")
+        balanced = result.in_equilibrium
+        turned = np.array([d.rotation_deg >= world.config.survive_rotation_deg for d in drops])
+        if method == "ticr":  # why TICR results fail physics (ICP's "contacts" include its penetrations)
+            print(f"        in equilibrium (Eq. 7) at the end: {100 * balanced.mean():.1f} %, of which "
+                  f"{100 * survived[balanced].mean() if balanced.any() else 0:.1f} % survive; the others "
+                  f"{100 * survived[~balanced].mean() if (~balanced).any() else 0:.1f} %; failures: "
+                  f"{int((~survived & turned).sum())} turned past the threshold, {int((~survived & ~turned).sum())} moved only")
     if count:
         ratio = survival["ticr"] / survival["icp"] if survival["icp"] > 0 else float("inf")
         print(f"  ratio TICR/ICP {ratio:.2f} (paper 24.6 % / 15.0 % = 1.64; goals: ratio >= 1.6, TICR >= 25 %)")

@@ -137,7 +137,8 @@ def test_early_drop_stops_only_the_worse_candidates_and_leaves_the_others_unchan
     some = register_batch([box], np.zeros(8, dtype=np.int64), poses, space, keep_fraction=0.125)
     dropped = some.stop_reason == STOP_REASONS.index("dropped")
     assert not (full.stop_reason == STOP_REASONS.index("dropped")).any()
-    assert 0 < dropped.sum() <= 7 and np.all(np.isin(some.iterations[dropped], [8, 20]))
+    drop_iterations = [iteration for iteration, _ in RegistrationConfig().early_drops]
+    assert 0 < dropped.sum() <= 7 and np.all(np.isin(some.iterations[dropped], drop_iterations))
     np.testing.assert_allclose(some.T_world_stone[~dropped], full.T_world_stone[~dropped], atol=1e-9)
     with pytest.raises(ValueError, match="keep_fraction"):
         register_batch([box], np.zeros(1, dtype=np.int64), poses[:1], space, keep_fraction=0.0)
@@ -171,3 +172,65 @@ def test_batches_in_worker_processes_give_what_one_process_gives(space, box):
     two = register_batch([box], np.zeros(3, dtype=np.int64), poses, space, config=config, workers=2)
     np.testing.assert_allclose(one.T_world_stone, two.T_world_stone, atol=1e-12)
     assert list(one.stop_reason) == list(two.stop_reason)
+
+
+@pytest.fixture(scope="module")
+def boxes_on_boxes(box):
+    """Three boxes on the ground, each turned about z, and 24 boxes seeded tilted above them."""
+    wall = wall_from_design(WallDesign(name="box", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=2.0, mean_thickness_m=1.5,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    for x in (1.0, 2.0, 3.0):
+        scene = scene.with_stone(box, make_transform(rotation_about_axis([0.0, 0.0, 1.0], 0.3 * x), [x, 0.1 * x - 0.2, 0.15]))
+    rng = np.random.default_rng(5)
+    poses = np.array([make_transform(rotation_about_axis(rng.normal(size=3), np.radians(rng.uniform(0, 30))),
+                                     [rng.uniform(0.8, 3.2), rng.uniform(-0.4, 0.4), rng.uniform(0.35, 0.6)]) for _ in range(24)])
+    return search_space(wall, scene), poses
+
+
+def test_a_candidate_stopped_out_of_equilibrium_returns_its_best_balanced_iterate(box, boxes_on_boxes):
+    import dataclasses
+
+    space, poses = boxes_on_boxes
+    base = RegistrationConfig(max_iterations=10, balanced_patience=0)
+    on = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space, config=base)
+    off = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                         config=dataclasses.replace(base, keep_best_balanced=False))
+    swapped = np.abs(on.T_world_stone - off.T_world_stone).max(axis=(1, 2)) > 0
+    assert swapped.any()
+    unsettled = [STOP_REASONS.index("iterations"), STOP_REASONS.index("stalled")]
+    assert np.isin(off.stop_reason[swapped], unsettled).all()
+    assert (~off.in_equilibrium[swapped] | (off.penetration_m[swapped] > 0.01)).all()  # the last iterate was not good
+    assert on.in_equilibrium[swapped].all() and (on.penetration_m[swapped] <= 0.01).all()
+    np.testing.assert_array_equal(on.T_world_stone[~swapped], off.T_world_stone[~swapped])
+
+
+def test_no_balanced_progress_for_the_patience_stops_a_candidate_as_stalled(box, boxes_on_boxes):
+    import dataclasses
+
+    space, poses = boxes_on_boxes
+    patient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                             config=dataclasses.replace(RegistrationConfig(), balanced_patience=0))
+    impatient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                               config=dataclasses.replace(RegistrationConfig(), balanced_patience=4))
+    assert impatient.iterations.sum() < patient.iterations.sum()
+    stopped_earlier = impatient.iterations < patient.iterations
+    assert (impatient.stop_reason[stopped_earlier] == STOP_REASONS.index("stalled")).all()
+    # Stopping early on a balanced pose loses no equilibrium.
+    assert impatient.in_equilibrium.sum() >= patient.in_equilibrium.sum() - 1
+
+
+def test_packed_stone_fields_interpolate_as_each_field_alone(box):
+    from drystone.planning.registration import _PackedFields
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    ball = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="ball").stone
+    fields = [box.distance_field, ball.distance_field]
+    rng = np.random.default_rng(0)
+    which = rng.integers(0, 2, 500)
+    points = rng.normal(scale=0.4, size=(500, 3))  # inside, near and beyond both grids
+    value, gradient = _PackedFields.of(fields).sample(which, points)
+    for k, field_ in enumerate(fields):
+        expected_value, expected_gradient = field_.sample(points[which == k])
+        np.testing.assert_array_equal(value[which == k], expected_value)
+        np.testing.assert_array_equal(gradient[which == k], expected_gradient)

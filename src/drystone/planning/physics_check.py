@@ -104,14 +104,21 @@ def check_candidates(
     executor = executor if executor is not None else LocalExecutor(workers)
     count = len(stone_index)
     size = max(1, min(_DROP_CHUNK, -(-count // max(1, getattr(executor, "workers", 1)))))
-    chunks = [np.arange(start, min(start + size, count)) for start in range(0, count, size)]
-    results: list[DropResult] = []
-    for chunk_results in executor.map_shared(_drop_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
-                                             dict(world=world, bodies=bodies)):
-        results.extend(chunk_results)
+    # Chunks of candidates of few stones: a world compiles one model per stone it drops (about
+    # 0.1 s each), so a worker given the drops of a few stones compiles a few models, not all.
+    # Each drop starts from a reset state, so the order does not change any result.
+    order = np.argsort(stone_index, kind="stable")
+    chunks = [order[start:start + size] for start in range(0, count, size)]
+    results: list[DropResult | None] = [None] * count
+    done = 0
+    for chunk, chunk_results in zip(chunks, executor.map_shared(_drop_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
+                                                                  dict(world=world, bodies=bodies))):
+        for k, result in zip(chunk, chunk_results):
+            results[k] = result
+        done += len(chunk)
         if progress is not None:
-            progress(len(results), count)
-    return results
+            progress(done, count)
+    return results  # type: ignore[return-value]
 
 
 _DROP_CHUNK = 250

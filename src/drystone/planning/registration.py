@@ -21,6 +21,13 @@ up the forced rotation about omega first; if the rows still contradict, they bec
 constraints (DAQP): their least-squares violation is minimised first, with the wall rows
 weighted by psi = 0.5 so that non-penetration prevails, and the fit second.
 
+Where the paper leaves a choice or the measured behaviour asked for one (RegistrationConfig
+documents each with its figures): the contact distance d_c is 3 mm; a TICR candidate that stops
+without converging and out of equilibrium returns its best balanced, penetration-free iterate, and
+one whose best balanced iterate stops improving stops (``keep_best_balanced``,
+``balanced_patience``); when only the best fraction is wanted, the clearly worse candidates of a
+batch stop early (``early_drops``).
+
 ICP is the same code path with neither the equilibrium test nor the constraints (the baseline
 the paper compares against), psi = 1 on every matched point and the same trust region.
 
@@ -28,7 +35,9 @@ Performance (ARCHITECTURE.md): distances and normals come from grid distance fie
 per planning iteration (`SearchSpace`), never from mesh queries; candidates are registered in
 batches, every array operation vectorised across the batch, so that only the two small
 per-candidate solves (the 6-row NNLS of Eq. 7 and the 6-variable QP of Eq. 8, both tens of
-microseconds in C) run in a Python loop; batches can be spread over processes.
+microseconds in C) run in a Python loop; the constraint rows of a whole batch are built at once,
+and the placed stones' fields are interpolated together (`_PackedFields`, one pass for every
+stone); batches can be spread over processes.
 """
 
 from __future__ import annotations
@@ -73,11 +82,14 @@ class RegistrationConfig:
     """Pose error (position m, sin of angle) between iterations below which registration stops (paper)."""
     match_distance_m: float = 0.3
     """d_i: foot points farther than this from their sample point are ignored."""
-    contact_distance_m: float = 0.01
+    contact_distance_m: float = 0.003
     """d_c: sample points this close to a rigid object (or inside it) are contacts. The paper
-    gives no value; 1 cm measured better than 2 cm here (benchmarks/registration.py: 26 % versus
-    22 % of 400 seeds survive physics): a stone "resting" on supports 2 cm away still tilts past
-    the physics check's 2 degrees as it settles onto them."""
+    gives no value. Physics survival of TICR results (benchmarks/registration.py setting, every
+    registered seed dropped, two samples of 600 seeds: the best-matched and seeds 8000-8599):
+    d_c = 1 cm 38.7 % and 21.0 %, 5 mm 42.3 % and 21.8 %, 3 mm 47.8 % and 23.3 %, 2 mm 48.8 % and
+    24.5 %; earlier, 2 cm 22 % versus 1 cm 26 % of 400 seeds. A stone "resting" on supports a few
+    millimetres away still tilts past the physics check's 2 degrees as it settles onto them; 3 mm
+    keeps a margin over the trilinear interpolation error of the 5 cm scene grid."""
     clearance_m: float = 0.0
     """Gap the zero-penetration rows keep from rigid objects (0: touching allowed, the paper)."""
     penetration_allowance_m: float = 0.1
@@ -98,12 +110,16 @@ class RegistrationConfig:
     gets out in two steps instead of five)."""
     batch_size: int = 256
     """Candidates registered together (memory grows as batch_size x max_sample_points)."""
-    early_drops: tuple[tuple[int, float], ...] = ((8, 2.0),)
+    early_drops: tuple[tuple[int, float], ...] = ((3, 2.5), (6, 1.6), (12, 1.25))
     """With ``keep_fraction`` < 1 (:func:`register_batch`): at each (iteration, margin) every
     batch stops the candidates outside its best margin x keep_fraction by (penetrating,
     foot-point RMSE), as RegistrationBatch.ranked orders them. The margins leave room for ranks
-    that change later (a second stage, (20, 1.25), measured no faster: by then most of the
-    others have stopped on their own)."""
+    that change later. Replayed on the recorded iterations of 2048 seeds registered to the end
+    (keep 1/4): a single stage (8, 2.0) ran 58 % of the candidate-iterations, these three stages
+    37 %, with more candidates in equilibrium among the kept quarter (419 against 384 of 512).
+    Measured on 8000 seeds, top 2000 through physics, two passes: registration 16 % faster than
+    with (3, 3.0), (6, 2.0), (12, 1.5), and 665 against 667 survivors after pass 1, 831 against
+    819 after pass 2."""
     coarse_sample_points: int = 200
     """Coarse to fine: a candidate registers on this many of its sample points until its pose
     settles, then on all of them (0: always all)."""
@@ -123,6 +139,22 @@ class RegistrationConfig:
     lift_when_stuck: bool = True
     """The first time a candidate is stuck, lift it straight up by its penetration (plus d_c)
     and go on registering, instead of giving up (not in the paper)."""
+    keep_best_balanced: bool = True
+    """TICR: a candidate that stops without converging (n_iter, stalled) and whose last pose is
+    not in equilibrium (Eq. 7) or penetrates a rigid object returns the pose of lowest foot-point
+    RMSE among the iterates that were in equilibrium and penetration-free, if it had one. Not in
+    the paper, which returns the last iterate. Measured on a sample (benchmarks/registration.py
+    setting): of the candidates that ran to n_iter, 2/3 ended out of equilibrium while cycling
+    between a fit step that lifts the stone off its supports and the forced rotation about omega
+    back onto them; out-of-equilibrium results survive the physics check in about 2 % of cases,
+    balanced ones in about 60 %. Alone it left the survival of 600 seeds unchanged (38.7 %); it
+    is what lets ``balanced_patience`` stop cycling candidates early (8 % fewer
+    candidate-iterations) without leaving them at an unbalanced last iterate."""
+    balanced_patience: int = 10
+    """TICR: a candidate whose best balanced iterate (``keep_best_balanced``) has not improved its
+    foot-point RMSE by ``balanced_progress_m`` for this many iterations has stalled (0: never)."""
+    balanced_progress_m: float = 0.002
+    """See ``balanced_patience``."""
     equilibrium: EquilibriumConfig = field(default_factory=EquilibriumConfig)
 
 
@@ -330,7 +362,7 @@ def register_batch(
     points, normals, valid = _pad_samples(samples)
     inventory = _Inventory(points=points, normals=normals, valid=valid,
                            length_scale_m=np.array([0.5 * float(s.form.dimensions_m[0]) for s in stones]),
-                           fields=tuple(s.distance_field for s in stones),
+                           fields=_PackedFields.of([s.distance_field for s in stones]),
                            half_extents_m=np.array([np.abs(s.vertices).max(axis=0) for s in stones]))
 
     out = _empty_batch(count)
@@ -349,6 +381,74 @@ def register_batch(
 
 
 @dataclass(frozen=True, kw_only=True)
+class _PackedFields:
+    """Several distance fields (one per stone, each its own grid) in one flat array, so that
+    points of many stones are interpolated in one vectorised pass instead of one call per stone.
+    Gives what :meth:`DistanceField.sample` gives, field by field (the test oracle)."""
+
+    values: np.ndarray
+    """(sum of node counts,) float32: every field's values, flattened, one after another."""
+    offset: np.ndarray
+    """(S,) int64: where each field's values start."""
+    origin: np.ndarray
+    """(S, 3) grid origins."""
+    upper: np.ndarray
+    """(S, 3) last grid nodes."""
+    spacing_m: np.ndarray
+    """(S,) grid spacings."""
+    shape: np.ndarray
+    """(S, 3) int64 node counts."""
+
+    @classmethod
+    def of(cls, fields: Sequence[DistanceField]) -> _PackedFields:
+        sizes = np.array([f.values.size for f in fields], dtype=np.int64)
+        return cls(values=np.concatenate([f.values.reshape(-1) for f in fields]) if len(fields) else np.zeros(0, np.float32),
+                   offset=np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64),
+                   origin=np.array([f.origin for f in fields]).reshape(-1, 3),
+                   upper=np.array([f.upper for f in fields]).reshape(-1, 3),
+                   spacing_m=np.array([f.spacing_m for f in fields]),
+                   shape=np.array([f.shape for f in fields], dtype=np.int64).reshape(-1, 3))
+
+    def sample(self, field_index: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) values and (N, 3) gradients of field ``field_index[k]`` at ``points[k]`` (its frame)."""
+        origin, upper, spacing = self.origin[field_index], self.upper[field_index], self.spacing_m[field_index]
+        shape = self.shape[field_index]
+        clamped = np.clip(points, origin, upper)
+        outside = points - clamped
+        outside_distance = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+        far = outside_distance > 0
+        u = (clamped - origin) / spacing[:, None]
+        i0 = np.minimum(np.floor(u).astype(np.int64), shape - 2)
+        t = u - i0
+        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+        sy = shape[:, 2]
+        sx = shape[:, 1] * sy
+        base = self.offset[field_index] + (i0[:, 0] * shape[:, 1] + i0[:, 1]) * sy + i0[:, 2]
+        v = self.values
+        # As geometry.distance_field.sample_together, operation for operation.
+        c000, c100, c010, c110 = v[base], v[base + sx], v[base + sy], v[base + sx + sy]
+        c001, c101, c011, c111 = v[base + 1], v[base + sx + 1], v[base + sy + 1], v[base + sx + sy + 1]
+        c00 = c000 + tx * (c100 - c000)
+        c10 = c010 + tx * (c110 - c010)
+        c01 = c001 + tx * (c101 - c001)
+        c11 = c011 + tx * (c111 - c011)
+        c0 = c00 + ty * (c10 - c00)
+        c1 = c01 + ty * (c11 - c01)
+        value = c0 + tz * (c1 - c0)
+        dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
+        dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
+        gradient = np.empty((len(points), 3))
+        gradient[:, 0] = dx0 + tz * (dx1 - dx0)
+        gradient[:, 1] = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
+        gradient[:, 2] = c1 - c0
+        gradient /= spacing[:, None]
+        if far.any():
+            value = value + outside_distance
+            gradient[far] = outside[far] / outside_distance[far, None]
+        return value.astype(float), gradient
+
+
+@dataclass(frozen=True, kw_only=True)
 class _Inventory:
     """What registration needs of each stone, stacked: samples padded to one width."""
 
@@ -360,7 +460,7 @@ class _Inventory:
     """(S, P) bool: real samples (the rest is padding)."""
     length_scale_m: np.ndarray
     """(S,) L of Eq. 7's torque weighing: half the stone's longest dimension."""
-    fields: tuple[DistanceField, ...]
+    fields: _PackedFields
     """The stones' own distance fields (from digitization), stone frames."""
     half_extents_m: np.ndarray
     """(S, 3) half the extent of each stone's axis-aligned box in its frame (about its centroid:
@@ -459,7 +559,7 @@ def _step(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray, row_points
 
     Most rows are far from active; they are added only once a solution violates them
     (constraint generation), starting from the rows with the least slack."""
-    upper = np.r_[np.full(3, config.max_step_rad), np.full(3, step_m)]
+    upper = np.array([config.max_step_rad] * 3 + [step_m] * 3)
     reduce = None
     if axis is not None:
         # Rotation only about omega, by at least phi: x = (s omega, t) with phi <= s.
@@ -471,7 +571,8 @@ def _step(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray, row_points
     for _ in range(_CONSTRAINT_ROUNDS):
         if reduce is not None:
             x, feasible = _qp(reduce.T @ H @ reduce, reduce.T @ f, A[rows] @ reduce, b[rows],
-                              np.r_[min(phi, config.max_step_rad), -upper[3:]], np.r_[config.max_step_rad, upper[3:]], soft=False)
+                              np.array([min(phi, config.max_step_rad)] + [-step_m] * 3),
+                              np.array([config.max_step_rad] + [step_m] * 3), soft=False)
             if feasible:
                 x = reduce @ x
             else:
@@ -514,7 +615,6 @@ _RANK_PENETRATION_M = 0.01
 """Penetration beyond which a candidate ranks after every penetration-free one (ranked's default)."""
 _PENETRATION_PROGRESS_M = 1e-3
 """A reduction of the deepest penetration by less than this is no progress (stuck_iterations)."""
-"""Rounds of constraint generation (the last solution is taken if rows are still violated)."""
 
 
 def _sin_angle(R: np.ndarray) -> np.ndarray:
@@ -534,42 +634,44 @@ def _rotations(a: np.ndarray) -> np.ndarray:
     return np.eye(3) + sin * K + (1.0 - cos) * (K @ K)
 
 
-def _reverse_rows(tree, rigid_points: np.ndarray, fields: Sequence[DistanceField], half_extents_m: np.ndarray,
+def _reverse_rows(tree, rigid_points: np.ndarray, fields: _PackedFields, half_extents_m: np.ndarray,
                   stone_index: np.ndarray, T: np.ndarray, radius_m: np.ndarray,
-                  reach_m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                  reach_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Non-penetration rows for the rigid points near each candidate, against its own field.
 
     The candidate at pose T has signed distance phi(q) at a rigid point q and outward gradient g
     (world); a step x = (a, t) moves q relative to the stone by -(a x (q - c) + t), so phi' ~
     phi - g . (a x (q - c) + t) >= 0 is the row [(q - c) x g, g] . x <= phi. For each candidate
-    (B poses T of stones ``stone_index``) returns (rows (K, 6), phi (K,), points (K, 3)) of the
-    points within ``reach_m`` of the stone (those a step can reach); fields are sampled once per
-    stone for all its candidates."""
+    (B poses T of stones ``stone_index``) the points within ``reach_m`` of the stone (those a step
+    can reach): rows (K, 6), phi (K,), points (K, 3), candidate b's in [bounds[b], bounds[b + 1])
+    of the (B + 1,) bounds; every stone's field is interpolated in one pass."""
     c = T[:, :3, 3]
     found = tree.query_ball_point(c, radius_m + reach_m, return_sorted=False)
     counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
     index = np.fromiter(itertools.chain.from_iterable(found), dtype=np.int64, count=int(counts.sum()))
     owner = np.repeat(np.arange(len(T)), counts)
     q = rigid_points[index]
-    R = T[owner, :3, :3]
+    R = np.ascontiguousarray(T[:, :3, :3])[owner]  # (contiguous first: gathering 3x3 blocks of 4x4 costs twice as much)
     local = np.matmul((q - c[owner])[:, None, :], R)[:, 0, :]  # R^T (q - c): the stone's frame
     # Only points within reach of the stone's box can reach the stone in one step.
     inside = np.all(np.abs(local) <= half_extents_m[stone_index[owner]] + reach_m[owner, None], axis=1)
     q, local, owner, R = q[inside], local[inside], owner[inside], R[inside]
-    phi = np.empty(len(q))
-    gradient = np.empty((len(q), 3))
-    stones = stone_index[owner]
-    order = np.argsort(stones, kind="stable")
-    bounds = np.searchsorted(stones[order], np.arange(len(fields) + 1))
-    for stone in np.flatnonzero(np.diff(bounds)):
-        mine = order[bounds[stone]:bounds[stone + 1]]
-        phi[mine], gradient[mine] = fields[stone].sample(local[mine])
+    phi, gradient = fields.sample(stone_index[owner], local)
     near = phi <= reach_m[owner]
     q, phi, owner = q[near], phi[near], owner[near]
     g = np.einsum("kij,kj->ki", R[near], gradient[near])
     rows = np.concatenate([np.cross(q - c[owner], g), g], axis=1)
-    splits = np.cumsum(np.bincount(owner, minlength=len(T)))[:-1]
-    return list(zip(np.split(rows, splits), np.split(phi, splits), np.split(q, splits)))
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=len(T)))])
+    return rows, phi, q, bounds
+
+
+def _reverse_penetration(phi: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(B,) deepest penetration max(0, -min phi) of each candidate's rigid points (_reverse_rows)."""
+    out = np.zeros(len(bounds) - 1)
+    nonempty = np.flatnonzero(np.diff(bounds) > 0)
+    if len(nonempty):
+        out[nonempty] = np.maximum(0.0, -np.minimum.reduceat(phi, bounds[nonempty]))
+    return out
 
 
 @dataclass
@@ -585,10 +687,10 @@ class _ChunkState:
 
 def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index: np.ndarray, inventory: _Inventory,
                  space: SearchSpace, tree, radius: np.ndarray, ticr: bool,
-                 config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One iteration's steps (len(idx), 6) for candidates ``idx`` of a batch on their first
-    ``width`` sample points; also whether each had no foot point (lost), its penetration and its
-    foot-point RMSE before the step."""
+    ``width`` sample points; also whether each had no foot point (lost), its penetration, its
+    foot-point RMSE and whether it was in equilibrium (TICR; False for ICP), all before the step."""
     stones = stone_index[idx]
     points, normals, valid = (inventory.points[stones, :width], inventory.normals[stones, :width],
                               inventory.valid[stones, :width])
@@ -616,7 +718,7 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
         empty = np.zeros((0, 6))
         for j in range(len(idx)):
             steps[j] = _step(H[j], f[j], empty, np.zeros(0), np.zeros((0, 3)), None, 0.0, config.max_step_m, config)
-        return steps, lost, np.zeros(len(idx)), rmse
+        return steps, lost, np.zeros(len(idx)), rmse, np.zeros(len(idx), dtype=bool)
 
     balanced, axes, counts = _equilibria(foot, c, inventory.length_scale_m[stones], config)
     has_axis = (counts > 0) & ~balanced & (np.abs(axes).sum(axis=1) > 0)
@@ -626,23 +728,30 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     near = (foot.d >= -reach[:, None]) & valid & (foot.d <= config.match_distance_m)
     rigid_rows = near & foot.on_rigid  # zero penetration into rigid objects
     wall_rows = near & ~foot.on_rigid & (foot.d >= config.penetration_allowance_m - reach[:, None])  # at most d_p
-    reverse = (_reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stones, T[idx], radius[idx], reach)
-               if tree is not None else [(np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)))] * len(idx))
+    reverse_all, phi_all, q_all, reverse_bounds = (
+        _reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stones, T[idx], radius[idx], reach)
+        if tree is not None else (np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)), np.zeros(len(idx) + 1, dtype=np.int64)))
+    # Every candidate's constraint rows at once, candidate by candidate (rigid, wall, then the
+    # reverse rows, each in point order). Penetrating points must come out (within one step's
+    # reach); the wall rows are scaled by psi so that, where the rows contradict, the rigid ones prevail.
+    jr, pr = np.nonzero(rigid_rows)
+    jw, pw = np.nonzero(wall_rows)
+    jv = np.repeat(np.arange(len(idx)), np.diff(reverse_bounds))
+    owner = np.concatenate([jr, jw, jv])
+    order = np.lexsort((np.repeat([0, 1, 2], [len(jr), len(jw), len(jv)]), owner))
+    A_all = np.concatenate([rows[jr, pr], config.surface_weight * rows[jw, pw], reverse_all])[order]
+    b_all = np.concatenate([np.maximum(-foot.d[jr, pr] - config.clearance_m, -step_m[jr]),
+                            config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[jw, pw], -step_m[jw]),
+                            np.maximum(phi_all - config.clearance_m, -step_m[jv])])[order]
+    points_all = np.concatenate([foot.p[jr, pr], foot.p[jw, pw], q_all])[order]
+    bounds = np.searchsorted(owner[order], np.arange(len(idx) + 1))
     for j, b in enumerate(idx):
-        r, w = rigid_rows[j], wall_rows[j]
-        reverse_rows, phi_q, q_near = reverse[j]
-        # Penetrating points must come out (within one step's reach); the wall rows are scaled by
-        # psi so that, where the rows contradict, the rigid ones prevail.
-        A = [rows[j, r], config.surface_weight * rows[j, w], reverse_rows]
-        bound = [np.maximum(-foot.d[j, r] - config.clearance_m, -step_m[j]),
-                 config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[j, w], -step_m[j]),
-                 np.maximum(phi_q - config.clearance_m, -step_m[j])]
-        row_points = [foot.p[j, r], foot.p[j, w], q_near]
-        steps[j] = _step(H[j], f[j], np.concatenate(A), np.concatenate(bound), np.concatenate(row_points),
+        lo, hi = bounds[j], bounds[j + 1]
+        steps[j] = _step(H[j], f[j], A_all[lo:hi], b_all[lo:hi], points_all[lo:hi],
                          axes[j] if has_axis[j] else None, state.phi[b], step_m[j], config)
-    reverse_penetration = np.array([max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
-    penetration = np.maximum(np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1), reverse_penetration)
-    return steps, lost, penetration, rmse
+    penetration = np.maximum(np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1),
+                             _reverse_penetration(phi_all, reverse_bounds))
+    return steps, lost, penetration, rmse, balanced
 
 
 def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory, space: SearchSpace, ticr: bool,
@@ -676,6 +785,9 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     history = [(0, T.copy())]  # (iteration, poses after it), recent ones, for the stall test
     last_rmse = np.full(batch, np.inf)
     lifted = np.zeros(batch, dtype=bool)
+    best_T = T.copy()
+    best_rmse = np.full(batch, np.inf)
+    best_iteration = np.zeros(batch, dtype=np.int64)
     shared = dict(stone_index=stone_index, inventory=inventory, space=space, tree=tree, radius=radius, ticr=ticr, config=config)
 
     for iteration in range(1, config.max_iterations + 1):
@@ -686,8 +798,15 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
         groups = [g for g in (idx[~fine[idx]], idx[fine[idx]]) if len(g)]
         outputs = [_group_steps(g, coarse_width if not fine[g[0]] else width, state, **shared) for g in groups]
         idx = np.concatenate(groups)
-        steps, lost, now, rmse_now = (np.concatenate(parts) for parts in zip(*outputs))
+        steps, lost, now, rmse_now, balanced_now = (np.concatenate(parts) for parts in zip(*outputs))
         last_rmse[idx] = np.where(lost, np.inf, rmse_now)
+        if ticr and config.keep_best_balanced:
+            # The best balanced, penetration-free iterate so far (RegistrationConfig.keep_best_balanced).
+            good = balanced_now & ~lost & (now <= _RANK_PENETRATION_M) & (rmse_now < best_rmse[idx])
+            progress_made = good & (rmse_now < best_rmse[idx] - config.balanced_progress_m)
+            best_rmse[idx[good]] = rmse_now[good]
+            best_T[idx[good]] = T[idx[good]]
+            best_iteration[idx[progress_made]] = iteration
 
         c = T[idx, :3, 3].copy()
         a, t = steps[:, :3], steps[:, 3:]
@@ -707,6 +826,11 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             moved = np.linalg.norm(T[idx, :3, 3] - before[idx, :3, 3], axis=1)
             turned = _sin_angle(T[idx, :3, :3] @ before[idx, :3, :3].transpose(0, 2, 1))
             stalled |= (moved < config.stall_tolerance[0]) & (turned < config.stall_tolerance[1]) & (when >= since[idx])
+        if ticr and config.keep_best_balanced and config.balanced_patience:
+            # No better balanced pose for balanced_patience iterations: cycling about a balanced
+            # pose that the fit step keeps leaving (RegistrationConfig.balanced_patience).
+            stalled |= np.isfinite(best_rmse[idx]) & (iteration - np.maximum(best_iteration[idx], since[idx])
+                                                      >= config.balanced_patience)
         stalled &= ~settled & ~lost
         refine = (settled | stalled) & ~fine[idx]  # the coarse stage is over: go on with every sample point
         fine[idx[refine]] = True
@@ -746,6 +870,25 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             active[dropped] = False
             reason[dropped] = STOP_REASONS.index("dropped")
 
+    final = _final_state(T, stone_index, points, valid, radius, inventory, space, tree, config)
+    if ticr and config.keep_best_balanced:
+        unsettled = (reason == STOP_REASONS.index("iterations")) | (reason == STOP_REASONS.index("stalled"))
+        swap = np.flatnonzero(unsettled & np.isfinite(best_rmse)
+                              & (~final["in_equilibrium"] | (final["penetration_m"] > _RANK_PENETRATION_M)))
+        if len(swap):
+            T[swap] = best_T[swap]
+            again = _final_state(T[swap], stone_index[swap], points[swap], valid[swap], radius[swap], inventory, space, tree,
+                                 config)
+            for key, value in again.items():
+                final[key][swap] = value
+    return dict(T_world_stone=T, converged=converged, iterations=iterations, stop_reason=reason, **final)
+
+
+def _final_state(T: np.ndarray, stone_index: np.ndarray, points: np.ndarray, valid: np.ndarray, radius: np.ndarray,
+                 inventory: _Inventory, space: SearchSpace, tree, config: RegistrationConfig) -> dict[str, np.ndarray]:
+    """RMSE over every sample point, equilibrium, contacts and penetration (both directions) at poses T."""
+    from scipy.spatial import cKDTree
+
     normals = inventory.normals[stone_index]
     foot = _foot_points(T, points, normals, valid, space, config)
     in_equilibrium, _, contacts = _equilibria(foot, T[:, :3, 3], inventory.length_scale_m[stone_index], config)
@@ -755,8 +898,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     penetration = np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1).clip(min=0.0)
     if len(space.rigid_points):
         tree = tree if tree is not None else cKDTree(space.rigid_points)
-        reverse = _reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stone_index, T, radius,
-                                np.zeros(batch))
-        penetration = np.maximum(penetration, [max(0.0, -float(phi_q.min())) if len(phi_q) else 0.0 for _, phi_q, _ in reverse])
-    return dict(T_world_stone=T, converged=converged, iterations=iterations, rmse_m=rmse, in_equilibrium=in_equilibrium,
-                penetration_m=penetration, contacts=contacts, stop_reason=reason)
+        _, phi, _, bounds = _reverse_rows(tree, space.rigid_points, inventory.fields, inventory.half_extents_m, stone_index, T,
+                                          radius, np.zeros(len(T)))
+        penetration = np.maximum(penetration, _reverse_penetration(phi, bounds))
+    return dict(rmse_m=rmse, in_equilibrium=in_equilibrium, penetration_m=penetration, contacts=contacts)
