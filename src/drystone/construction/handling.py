@@ -117,6 +117,8 @@ def pick_from_site(segment_world: np.ndarray, obstacles_world: np.ndarray, body_
                                   failed_grasps=len(failures), planning_time_s=planning)
         planning += grasps.planning_time_s
         if not grasps.grasps:
+            if plans < config.attempts:
+                continue  # planned again: new samples on the same segment
             return HandlingResult(ok=False, reason="no valid grasp on the segment", failures=tuple(failures),
                                   failed_grasps=len(failures), plans=plans, planning_time_s=planning)
         grasp = grasps.grasps[0]
