@@ -85,8 +85,12 @@ def _load_digitize_config(path):
 
 
 DEMO = {"wall": "demo", "stones": 36, "size_range": (0.4, 0.65), "inventory_min": 20, "inventory_max": 24,
-        "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0}
-"""The main job's embedded defaults: a 2 m x 0.8 m wall from 36 site stones, in under 10 minutes on 2 cores."""
+        "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0,
+        "grasp_planning": False}
+"""The main job's embedded defaults: a 2 m x 0.8 m wall from 36 site stones, in under 10 minutes on 2 cores.
+It picks with the stand-in grasp: with planned grasps (``drystone build --wall demo``) a third of the
+site stones get no valid grasp on their perceived segment and most wall placements no pick-and-place
+plan yet, so the demo wall would stay a few stones high (README, "What works today")."""
 
 
 def _build_progress(console):
@@ -157,7 +161,7 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
                                  planner_top=args.top or defaults.get("top", 5_000),
                                  planner_passes=args.passes or defaults.get("passes", 2),
                                  simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations, execution=execution,
-                                 grasp_planning=not getattr(args, "stand_in_grasp", False),
+                                 grasp_planning=not getattr(args, "stand_in_grasp", False) and defaults.get("grasp_planning", True),
                                  finding=getattr(args, "finding", None) or defaults.get("finding", "perception"),
                                  site_folder=str(Path(args.import_folder).resolve()) if getattr(args, "import_folder", None) else None,
                                  site_units=getattr(args, "units", None), site_scale=getattr(args, "scale", 1.0))
@@ -668,7 +672,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--finding", choices=("perception", "truth"), default=None,
                        help="find site stones with the perception pipeline (default) or by the simulation's truth")
         p.add_argument("--stand-in-grasp", action="store_true",
-                       help="pick with the stand-in grasp that always holds, instead of planned grasps executed in MuJoCo")
+                       help="pick with the stand-in grasp that always holds, instead of planned grasps executed in MuJoCo "
+                            "(drystone run always does)")
         p.add_argument("--position-error", type=float, default=None,
                        help="machine release error, std per horizontal axis, metres (0.05; demo 0.03)")
         p.add_argument("--rotation-error", type=float, default=None,
