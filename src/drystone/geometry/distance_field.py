@@ -70,6 +70,33 @@ class DistanceField:
         return cls(origin=arrays["origin"], spacing_m=float(arrays["spacing_m"]), values=arrays["values"])
 
 
+def trilinear(values: np.ndarray, base: np.ndarray, sx, sy, t: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
+    """Value (N,) and gradient (N, 3) of the trilinear interpolant of flat grid ``values`` in the
+    cells whose corner (0, 0, 0) is at flat index ``base`` (N,), with flat strides ``sx`` and ``sy``
+    along x and y (scalars or (N,); 1 along z), at fractional offsets ``t`` (N, 3) in the cell, for
+    cells of size ``spacing`` (a scalar or (N,)). Interpolates along x, then y, then z; the gradient
+    is the derivative of the same polynomial."""
+    v = values
+    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+    c000, c100, c010, c110 = v[base], v[base + sx], v[base + sy], v[base + sx + sy]
+    c001, c101, c011, c111 = v[base + 1], v[base + sx + 1], v[base + sy + 1], v[base + sx + sy + 1]
+    c00 = c000 + tx * (c100 - c000)
+    c10 = c010 + tx * (c110 - c010)
+    c01 = c001 + tx * (c101 - c001)
+    c11 = c011 + tx * (c111 - c011)
+    c0 = c00 + ty * (c10 - c00)
+    c1 = c01 + ty * (c11 - c01)
+    value = c0 + tz * (c1 - c0)
+    dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
+    dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
+    gradient = np.empty((len(t), 3))
+    gradient[:, 0] = dx0 + tz * (dx1 - dx0)
+    gradient[:, 1] = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
+    gradient[:, 2] = c1 - c0
+    gradient /= np.reshape(spacing, (-1, 1)) if np.ndim(spacing) else spacing
+    return value, gradient
+
+
 def sample_together(fields: Sequence[DistanceField], points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """:meth:`DistanceField.sample` of several fields on one grid (same origin, spacing and
     shape) at the same points: the cell lookup and weights are computed once for all of them.
@@ -92,29 +119,12 @@ def sample_together(fields: Sequence[DistanceField], points: np.ndarray) -> list
     u = (clamped - first.origin) / first.spacing_m
     i0 = np.minimum(np.floor(u).astype(np.int64), np.array([nx, ny, nz]) - 2)
     t = u - i0
-    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
     base = (i0[:, 0] * ny + i0[:, 1]) * nz + i0[:, 2]  # flat index of corner (0, 0, 0)
     sx, sy = ny * nz, nz
     results = []
     for field_ in fields:
         v = field_.values.reshape(-1)
-        c000, c100, c010, c110 = v[base], v[base + sx], v[base + sy], v[base + sx + sy]
-        c001, c101, c011, c111 = v[base + 1], v[base + sx + 1], v[base + sy + 1], v[base + sx + sy + 1]
-        # Interpolate along x, then y, then z; the gradient is the derivative of the same polynomial.
-        c00 = c000 + tx * (c100 - c000)
-        c10 = c010 + tx * (c110 - c010)
-        c01 = c001 + tx * (c101 - c001)
-        c11 = c011 + tx * (c111 - c011)
-        c0 = c00 + ty * (c10 - c00)
-        c1 = c01 + ty * (c11 - c01)
-        value = c0 + tz * (c1 - c0)
-        dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
-        dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
-        gradient = np.empty((len(points), 3))
-        gradient[:, 0] = dx0 + tz * (dx1 - dx0)
-        gradient[:, 1] = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
-        gradient[:, 2] = c1 - c0
-        gradient /= field_.spacing_m
+        value, gradient = trilinear(v, base, sx, sy, t, field_.spacing_m)
         if far.any():
             value = value + outside_distance
             gradient[far] = outside[far] / outside_distance[far, None]

@@ -49,11 +49,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drystone.errors import InputError
-from drystone.geometry.distance_field import DistanceField, sample_together
+from drystone.geometry.distance_field import DistanceField, sample_together, trilinear
 from drystone.geometry.sampling import sample_surface
 from drystone.geometry.transforms import transform_points
+from drystone.planning.equilibrium import (
+    EquilibriumConfig,
+    equilibria_of_groups,
+    voxel_subsample_groups,
+)
 from drystone.planning.executor import Executor, LocalExecutor
-from drystone.planning.equilibrium import EquilibriumConfig, equilibria_of_groups, voxel_subsample_groups
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallTarget
 from drystone.stones.record import Stone
@@ -420,28 +424,10 @@ class _PackedFields:
         u = (clamped - origin) / spacing[:, None]
         i0 = np.minimum(np.floor(u).astype(np.int64), shape - 2)
         t = u - i0
-        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
         sy = shape[:, 2]
         sx = shape[:, 1] * sy
         base = self.offset[field_index] + (i0[:, 0] * shape[:, 1] + i0[:, 1]) * sy + i0[:, 2]
-        v = self.values
-        # As geometry.distance_field.sample_together, operation for operation.
-        c000, c100, c010, c110 = v[base], v[base + sx], v[base + sy], v[base + sx + sy]
-        c001, c101, c011, c111 = v[base + 1], v[base + sx + 1], v[base + sy + 1], v[base + sx + sy + 1]
-        c00 = c000 + tx * (c100 - c000)
-        c10 = c010 + tx * (c110 - c010)
-        c01 = c001 + tx * (c101 - c001)
-        c11 = c011 + tx * (c111 - c011)
-        c0 = c00 + ty * (c10 - c00)
-        c1 = c01 + ty * (c11 - c01)
-        value = c0 + tz * (c1 - c0)
-        dx0 = (c100 - c000) + ty * ((c110 - c010) - (c100 - c000))
-        dx1 = (c101 - c001) + ty * ((c111 - c011) - (c101 - c001))
-        gradient = np.empty((len(points), 3))
-        gradient[:, 0] = dx0 + tz * (dx1 - dx0)
-        gradient[:, 1] = (c10 - c00) + tz * ((c11 - c01) - (c10 - c00))
-        gradient[:, 2] = c1 - c0
-        gradient /= spacing[:, None]
+        value, gradient = trilinear(self.values, base, sx, sy, t, spacing)
         if far.any():
             value = value + outside_distance
             gradient[far] = outside[far] / outside_distance[far, None]
