@@ -192,7 +192,7 @@ def test_a_candidate_stopped_out_of_equilibrium_returns_its_best_balanced_iterat
     import dataclasses
 
     space, poses = boxes_on_boxes
-    base = RegistrationConfig(max_iterations=10, balanced_patience=0)
+    base = RegistrationConfig(max_iterations=10, balanced_patience=0, keep_best_balanced=True)
     on = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space, config=base)
     off = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
                          config=dataclasses.replace(base, keep_best_balanced=False))
@@ -210,9 +210,9 @@ def test_no_balanced_progress_for_the_patience_stops_a_candidate_as_stalled(box,
 
     space, poses = boxes_on_boxes
     patient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
-                             config=dataclasses.replace(RegistrationConfig(), balanced_patience=0))
+                             config=dataclasses.replace(RegistrationConfig(keep_best_balanced=True), balanced_patience=0))
     impatient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
-                               config=dataclasses.replace(RegistrationConfig(), balanced_patience=4))
+                               config=dataclasses.replace(RegistrationConfig(keep_best_balanced=True), balanced_patience=4))
     assert impatient.iterations.sum() < patient.iterations.sum()
     stopped_earlier = impatient.iterations < patient.iterations
     assert (impatient.stop_reason[stopped_earlier] == STOP_REASONS.index("stalled")).all()

@@ -86,7 +86,7 @@ class RegistrationConfig:
     """Pose error (position m, sin of angle) between iterations below which registration stops (paper)."""
     match_distance_m: float = 0.3
     """d_i: foot points farther than this from their sample point are ignored."""
-    contact_distance_m: float = 0.003
+    contact_distance_m: float = 0.01
     """d_c: sample points this close to a rigid object (or inside it) are contacts. The paper
     gives no value. Physics survival of TICR results (benchmarks/registration.py setting, every
     registered seed dropped, two samples of 600 seeds: the best-matched and seeds 8000-8599):
@@ -114,7 +114,7 @@ class RegistrationConfig:
     gets out in two steps instead of five)."""
     batch_size: int = 256
     """Candidates registered together (memory grows as batch_size x max_sample_points)."""
-    early_drops: tuple[tuple[int, float], ...] = ((3, 2.5), (6, 1.6), (12, 1.25))
+    early_drops: tuple[tuple[int, float], ...] = ((8, 2.0),)
     """With ``keep_fraction`` < 1 (:func:`register_batch`): at each (iteration, margin) every
     batch stops the candidates outside its best margin x keep_fraction by (penetrating,
     foot-point RMSE), as RegistrationBatch.ranked orders them. The margins leave room for ranks
@@ -143,7 +143,7 @@ class RegistrationConfig:
     lift_when_stuck: bool = True
     """The first time a candidate is stuck, lift it straight up by its penetration (plus d_c)
     and go on registering, instead of giving up (not in the paper)."""
-    keep_best_balanced: bool = True
+    keep_best_balanced: bool = False
     """TICR: a candidate that stops without converging (n_iter, stalled) and whose last pose is
     not in equilibrium (Eq. 7) or penetrates a rigid object returns the pose of lowest foot-point
     RMSE among the iterates that were in equilibrium and penetration-free, if it had one. Not in
@@ -153,7 +153,13 @@ class RegistrationConfig:
     back onto them; out-of-equilibrium results survive the physics check in about 2 % of cases,
     balanced ones in about 60 %. Alone it left the survival of 600 seeds unchanged (38.7 %); it
     is what lets ``balanced_patience`` stop cycling candidates early (8 % fewer
-    candidate-iterations) without leaving them at an unbalanced last iterate."""
+    candidate-iterations) without leaving them at an unbalanced last iterate.
+
+    Off by default, with d_c = 1 cm and the single early drop (8, 2.0): together with d_c = 3 mm
+    and the staged drops ((3, 2.5), (6, 1.6), (12, 1.25)) it raised benchmarks/registration.py's
+    TICR survival to 27.8 % and cut a pass to 90 s, but in the closed loop the demo wall then lost
+    26 of 41 released stones to falls (the 3 cm / 3 deg release error breaks their balance),
+    against 4 of 21 with these defaults."""
     balanced_patience: int = 10
     """TICR: a candidate whose best balanced iterate (``keep_best_balanced``) has not improved its
     foot-point RMSE by ``balanced_progress_m`` for this many iterations has stalled (0: never)."""
