@@ -159,7 +159,7 @@ class RegistrationConfig:
     and the staged drops ((3, 2.5), (6, 1.6), (12, 1.25)) it raised benchmarks/registration.py's
     TICR survival to 27.8 % and cut a pass to 90 s, but in the closed loop the demo wall then lost
     26 of 41 released stones to falls (the 3 cm / 3 deg release error breaks their balance),
-    against 4 of 21 with these defaults."""
+    against 4 of 22 with these defaults."""
     balanced_patience: int = 10
     """TICR: a candidate whose best balanced iterate (``keep_best_balanced``) has not improved its
     foot-point RMSE by ``balanced_progress_m`` for this many iterations has stalled (0: never)."""
