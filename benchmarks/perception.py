@@ -43,7 +43,11 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     from drystone.perception.segment2d import StoneSegmenter
-    from drystone.perception.simulated import ABLATIONS, SimulatedSiteConfig, perceive_simulated_site
+    from drystone.perception.simulated import (
+        ABLATIONS,
+        SimulatedSiteConfig,
+        perceive_simulated_site,
+    )
 
     if args.real and not REAL.is_dir():
         print(f"skipped: {REAL} is absent (see ../shared/data/README.md)")
