@@ -50,3 +50,23 @@ def test_a_stored_stone_rests_in_its_slot_and_its_refined_pose_is_close_to_the_t
     lowest = (stored.stone.low_vertices @ stored.T_stored_settled[:3, :3].T + stored.T_stored_settled[:3, 3])[:, 2].min()
     assert lowest == pytest.approx(0.0, abs=0.01)  # resting on the ground
     assert stored.digitization["refined"] and stored.digitization["refinement_error"][0] < 0.01
+
+
+def test_a_scan_that_cannot_be_digitized_goes_back_to_the_site_and_the_others_are_stored():
+    from drystone.stones.digitize import DigitizeConfig
+
+    wall = example_wall("demo")
+    scene = Scene.flat_ground((-4.0, -8.0), (8.0, 4.0), cell_m=0.5)
+    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
+    config = StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.4), grid_nodes_longest_axis=24, target_faces=800)
+    small, = site_batch(0, seed=1, config=config)[:1]
+    large = type(small)(vertices=small.vertices * 5.0, faces=small.faces, density_kg_m3=small.density_kg_m3, source=small.source)
+    # a stone over 1.5 m is implausible for this digitizer: its "scan" fails, the build goes on
+    not_picked = []
+    stored = store_stones([(0, "s-000", large), (1, "s-001", small)], wall=wall, ground=ground,
+                          ground_mesh=(scene.ground_vertices, scene.ground_faces), seed=1, workers=1,
+                          simulated_scan=False, digitize=DigitizeConfig(plausible_size_m=(0.03, 1.5)),
+                          on_not_picked=lambda index, detail: not_picked.append((index, detail)))
+    assert [s.site_index for s in stored] == [1]
+    assert [index for index, _ in not_picked] == [0]
+    assert "could not be digitized" in not_picked[0][1]["reason"]

@@ -41,3 +41,14 @@ def test_two_solids_are_refused_and_debris_dropped():
     with_debris = trimesh.util.concatenate([a, chip])
     vertices, faces, report = repair_mesh(with_debris.vertices, with_debris.faces)
     assert report.removed_components == 1 and len(faces) == 12
+
+
+def test_two_solids_joined_at_one_vertex_are_not_one_closed_solid():
+    # watertight and one body by its vertices, but two surfaces by their edges (a decimation pinch)
+    first, second = trimesh.creation.box(), trimesh.creation.box()
+    second.apply_translation((1.0, 1.0, 1.0))
+    joined = trimesh.util.concatenate([first, second])
+    joined.merge_vertices()
+    assert len(joined.vertices) == 15 and joined.is_watertight
+    closed, reason = is_closed_solid(joined.vertices, joined.faces)
+    assert not closed and "edge-connected" in reason

@@ -35,7 +35,7 @@ import trimesh
 from drystone.construction.finding import SiteFinder, true_segment_finder
 from drystone.construction.handling import HandlingConfig, pick_from_site
 from drystone.construction.refinement import RefinementConfig, refine_pose
-from drystone.errors import InputError
+from drystone.errors import DrystoneError, InputError
 from drystone.geometry.io import MESH_SUFFIXES, read_mesh
 from drystone.geometry.transforms import (
     make_transform,
@@ -124,8 +124,16 @@ def imported_site(folder: str | os.PathLike, *, units: str | None = None, scale:
     return stones
 
 
-def _digitize_site_stone(job) -> tuple[Stone, object]:
-    """Scan one site stone in hand and digitize it (or digitize its true mesh: a perfect scan)."""
+def _digitize_site_stone(job) -> tuple[Stone | None, object]:
+    """Scan one site stone in hand and digitize it (or digitize its true mesh: a perfect scan);
+    (None, why) when the scan cannot be digitized (the stone goes back to the site)."""
+    try:
+        return _digitize_site_stone_or_raise(job)
+    except DrystoneError as error:  # a scan that cannot become a closed solid, an ambiguous scan
+        return None, f"{type(error).__name__}: {error}"
+
+
+def _digitize_site_stone_or_raise(job) -> tuple[Stone, object]:
     stone_id, site_stone, seed, scan_config, config, simulated = job
     provenance = {**site_stone.source, "grasp": "simple stand-in grasp across the intermediate axis (no grasp planner)",
                   "finding": "true site segments (no perception)"}
@@ -195,8 +203,8 @@ def store_stones(
     is called as each is done (to commit it), in input order. Without ``simulated_scan`` each stone
     is digitized from its true mesh (a perfect scan: faster, for tests). With ``handling`` the pick
     is planned on the stone's map segment (from ``finder``, default `true_segment_finder`) and
-    executed in MuJoCo; a stone that is not found, or that no grasp holds, stays on the site and
-    ``on_not_picked(site_index, detail)`` is called instead."""
+    executed in MuJoCo; a stone that is not found, that no grasp holds, or whose scan cannot be
+    digitized stays on the site and ``on_not_picked(site_index, detail)`` is called instead."""
     if not generated:
         return []
     jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize, simulated_scan)
@@ -225,7 +233,11 @@ def store_stones(
             return None
         return detail
 
-    def finish(index: int, site_stone: SiteStone, stone: Stone, truth) -> None:
+    def finish(index: int, site_stone: SiteStone, stone: Stone | None, truth) -> None:
+        if stone is None:
+            if on_not_picked is not None:
+                on_not_picked(index, {"reason": f"the in-hand scan could not be digitized ({truth})"})
+            return
         rng = np.random.default_rng([seed, index, 2])
         site_xy = stock_slot(index, wall) + np.array([0.0, -1.2])
         mesh = site_stone.mesh

@@ -87,7 +87,7 @@ def _non_manifold_faces(faces: np.ndarray) -> np.ndarray:
 
 
 def is_closed_solid(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, str]:
-    """Whether the mesh is watertight, manifold, consistently outward and one component."""
+    """Whether the mesh is watertight, manifold, consistently outward and one edge-connected component."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
@@ -97,6 +97,12 @@ def is_closed_solid(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, str]
         return False, "inconsistent face winding"
     if mesh.body_count != 1:
         return False, f"{mesh.body_count} separate components"
+    # Two solids touching at a single vertex (a pinch, as decimation can leave) are one body by
+    # their vertices but two surfaces by their edges: VSA and edge finding need one surface.
+    from trimesh.graph import connected_components
+
+    if len(connected_components(mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1)) != 1:
+        return False, "faces not edge-connected (solids joined at a vertex)"
     if not mesh.volume > 0:
         return False, f"non-positive enclosed volume {mesh.volume:.3e}"
     return True, "closed solid"
