@@ -43,7 +43,7 @@ def test_a_site_stone_is_picked_from_its_map_segment(flat, make_stone):
     local = transform_points(np.linalg.inv(T), found.segment_world)
     assert np.all(np.abs(local) <= np.array([0.3, 0.2, 0.15]) + 0.05)
     result = pick_from_site(found.segment_world, found.obstacles_world, RigidBody.from_stone(stone, T, convex_parts=parts),
-                            ground, rng=np.random.default_rng(1), viewpoint=found.viewpoint)
+                            ground, rng=np.random.default_rng(1))
     assert result.ok and result.plans >= 1 and result.failed_grasps == result.plans - 1
 
 
@@ -63,7 +63,7 @@ def test_grasps_planned_on_a_wrong_belief_fail_and_are_counted(flat, make_stone)
     wrong[1, 3] += 0.6
     missed = pick_for_placement(stone, T_world_believed=wrong, rng=np.random.default_rng(2), **common)
     assert not missed.ok and missed.failed_grasps == 2 and len(missed.failures) == 2
-    assert missed.reason == "2 grasps failed"
+    assert missed.reason == "2 grasps failed in 2 plans"
 
 
 def test_a_stone_the_map_does_not_find_stays_on_the_site():

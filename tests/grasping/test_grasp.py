@@ -27,6 +27,7 @@ from drystone.grasping.grasp import (
     hold_torque_nm,
     plan_segment_grasps,
     sample_grasps,
+    segment_ground_z,
 )
 from drystone.grasping.gripper import GripperConfig, gripper_boxes
 
@@ -149,6 +150,32 @@ def test_partial_view_centroid_and_normals(rng):
     assert centroid == pytest.approx([1.0, 2.0, radius], abs=0.02)
     normals = estimate_normals(points, viewpoint=[1.0, 2.0, 10.0])
     assert np.median(np.einsum("ij,ij->i", normals, top)) > 0.99  # outward, like the sphere's own
+
+
+def test_a_stone_seen_from_both_sides_gets_outward_normals_on_both(rng):
+    # the site map sees a stone from sensors on either side: no single viewpoint saw every point
+    radius = 0.4
+    direction = rng.normal(size=(4000, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    seen = direction[direction[:, 2] > -0.2]
+    points = radius * seen + [0.0, 0.0, radius]
+    inside = estimate_centroid(points, ground_z_m=0.0)
+    outward = np.einsum("ij,ij->i", estimate_normals(points, interior=inside), seen)
+    assert np.mean(outward > 0.9) > 0.97
+    # one of the sensors as the viewpoint flips the far side's normals inward
+    toward_one = np.einsum("ij,ij->i", estimate_normals(points, viewpoint=[0.0, -3.0, 2.0]), seen)
+    assert np.mean(toward_one < -0.9) > 0.2
+    with pytest.raises(InputError, match="not both"):
+        estimate_normals(points, viewpoint=[0.0, -3.0, 2.0], interior=inside)
+
+
+def test_the_ground_under_a_segment_is_its_median_height_not_its_noisiest_point(rng):
+    ground = np.column_stack([rng.uniform(-1.0, 1.0, (3000, 2)), rng.normal(0.0, 0.01, 3000)])
+    neighbour = np.column_stack([rng.uniform(0.5, 0.9, (500, 2)), rng.uniform(0.0, 0.4, 500)])  # a stone beside it
+    stone = np.column_stack([rng.uniform(-0.2, 0.2, (800, 2)), rng.uniform(0.005, 0.3, 800)])
+    obstacles = np.vstack([ground, neighbour])
+    assert segment_ground_z(stone, obstacles) == pytest.approx(0.0, abs=0.003)
+    assert obstacles[:, 2].min() < -0.025  # what the lowest point would have said
 
 
 def test_grasp_distance_counts_the_half_turn_as_the_same_grasp():

@@ -99,7 +99,7 @@ def _lift(body: RigidBody, base: float) -> float:
 
 
 def pick_from_site(segment_world: np.ndarray, obstacles_world: np.ndarray, body_true: RigidBody,
-                   ground: HeightField, *, rng: np.random.Generator, viewpoint: np.ndarray | None = None,
+                   ground: HeightField, *, rng: np.random.Generator,
                    static_bodies: Sequence[RigidBody] = (), config: HandlingConfig = HandlingConfig(),
                    heap: HeapConfig | None = None, simulation: GraspSimConfig = GraspSimConfig()) -> HandlingResult:
     """Pick a stone seen only as a map segment, and spin it for its scan (module docstring)."""
@@ -110,8 +110,8 @@ def pick_from_site(segment_world: np.ndarray, obstacles_world: np.ndarray, body_
     sim = replace(simulation, spin_angle_rad=config.scan_spin_rad, lift_height_m=_lift(body_true, simulation.lift_height_m))
     for plans in range(1, config.attempts + 1):
         try:
-            grasps = plan_segment_grasps(segment_world, obstacles_world, rng=rng, viewpoint=viewpoint,
-                                         gripper=heap.gripper, keep=1)
+            # the map holds the stone as several sensors saw it: normals point away from its centroid
+            grasps = plan_segment_grasps(segment_world, obstacles_world, rng=rng, gripper=heap.gripper, keep=1)
         except EmptyInputError as error:
             return HandlingResult(ok=False, reason=f"no grasp: {error}", failures=tuple(failures), plans=plans,
                                   failed_grasps=len(failures), planning_time_s=planning)
@@ -134,7 +134,8 @@ def pick_from_site(segment_world: np.ndarray, obstacles_world: np.ndarray, body_
         moved = outcome.T_world_stone_final @ invert_transform(body.T_world_body)
         segment_world = segment_world @ moved[:3, :3].T + moved[:3, 3]
         body = body.with_pose(outcome.T_world_stone_final)
-    return HandlingResult(ok=False, reason=f"{config.attempts} grasps failed", failed_grasps=len(failures),
+    return HandlingResult(ok=False, reason=f"{len(failures)} grasps failed in {config.attempts} plans",
+                          failed_grasps=len(failures),
                           failures=tuple(failures), plans=config.attempts, planning_time_s=planning)
 
 
@@ -189,5 +190,6 @@ def pick_for_placement(stone, *, T_world_believed: np.ndarray, T_world_true: np.
             return HandlingResult(ok=True, reason="", failed_grasps=len(failures), failures=tuple(failures),
                                   plans=plans, reoriented=reoriented, planning_time_s=planning,
                                   T_world_ee=plan.placement.pick.T_world_ee)
-    return HandlingResult(ok=False, reason=f"{config.attempts} grasps failed", failed_grasps=len(failures),
+    return HandlingResult(ok=False, reason=f"{len(failures)} grasps failed in {config.attempts} plans",
+                          failed_grasps=len(failures),
                           failures=tuple(failures), plans=config.attempts, reoriented=reoriented, planning_time_s=planning)

@@ -223,8 +223,7 @@ def store_stones(
             if on_not_picked is not None:
                 on_not_picked(index, {"reason": "not found on the site"})
             return None
-        result = pick_from_site(found.segment_world, found.obstacles_world, body, ground, rng=rng,
-                                viewpoint=found.viewpoint, config=handling)
+        result = pick_from_site(found.segment_world, found.obstacles_world, body, ground, rng=rng, config=handling)
         detail = {**found.detail, "grasp": "planned on the map segment, executed in MuJoCo (drystone.construction.handling)",
                   "site_pick": result.detail()}
         if not result.ok:

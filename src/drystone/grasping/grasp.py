@@ -302,18 +302,26 @@ def _points(array, name: str) -> np.ndarray:
 
 
 # --- partial views ---------------------------------------------------------------------------
-def estimate_normals(points: np.ndarray, *, viewpoint: np.ndarray | None = None, neighbours: int = 16) -> np.ndarray:
-    """(N, 3) unit normals of a cloud (N, 3) by local PCA, oriented toward ``viewpoint`` (the
-    sensor that saw the points) or, without one, away from the cloud's mean."""
+def estimate_normals(points: np.ndarray, *, viewpoint: np.ndarray | None = None, interior: np.ndarray | None = None,
+                     neighbours: int = 16) -> np.ndarray:
+    """(N, 3) unit normals of a cloud (N, 3) by local PCA, oriented toward ``viewpoint`` (3,) (the
+    one sensor that saw all the points), or away from ``interior`` (3,) (a point inside the object:
+    a cloud seen from several sides, where no single sensor saw every point), or, with neither,
+    away from the cloud's mean."""
     points = _points(points, "points")
     if len(points) < 3:
         raise EmptyInputError(f"points must hold at least 3 points, got {len(points)}")
+    if viewpoint is not None and interior is not None:
+        raise InputError("give viewpoint or interior, not both")
     k = min(neighbours, len(points))
     _, index = cKDTree(points).query(points, k=k)
     local = points[index] - points[index].mean(axis=1, keepdims=True)
     _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
     normals = vectors[:, :, 0]
-    reference = (np.asarray(viewpoint, dtype=float) - points) if viewpoint is not None else (points - points.mean(axis=0))
+    if viewpoint is not None:
+        reference = np.asarray(viewpoint, dtype=float) - points
+    else:
+        reference = points - (np.asarray(interior, dtype=float) if interior is not None else points.mean(axis=0))
     flip = np.einsum("ij,ij->i", normals, reference) < 0
     normals[flip] *= -1
     return normals
@@ -647,10 +655,10 @@ def descend(points_local: np.ndarray, gripper: GripperConfig, opening_m: float, 
 def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: GripperConfig = _GRIPPER,
                   config: GraspConfig = GraspConfig(), arm: ArmConfig | None = None,
                   T_world_base: np.ndarray | None = None, keep: int | None = None,
-                  candidates: np.ndarray | None = None) -> GraspSet:
+                  candidates: np.ndarray | None = None, stay_at_candidates: bool = True) -> GraspSet:
     """Valid grasps on ``target``, ranked (module docstring); ``keep`` caps how many come back;
     ``candidates`` (indices into the target's points) restricts where sample points may lie (and
-    then the grasps stay at them: no slide onto the centroid)."""
+    then, with ``stay_at_candidates``, the grasps stay at them: no slide onto the centroid)."""
     start = time.perf_counter()
     pool = np.arange(len(target.points_world)) if candidates is None else np.asarray(candidates, dtype=np.int64)
     count = min(config.sample_count, len(pool))
@@ -670,7 +678,7 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
     hypotheses = 0
     # a caller that restricts the sample points (a reorientation grasp on the mid-plane) wants the
     # grasps there: no slide
-    slide_onto_centroid = config.centre_on_centroid and candidates is None
+    slide_onto_centroid = config.centre_on_centroid and (candidates is None or not stay_at_candidates)
     for s, point_index in enumerate(sample_index):
         point = target.points_world[point_index]
         # the gripper lies within reach_radius of its origin, which is within reach_radius (the slide
@@ -720,22 +728,25 @@ def plan_segment_grasps(points_world: np.ndarray, obstacles_world: np.ndarray, *
     """Grasps on a segmented stone instance before its scan (paper, Fig. 6G): the one call for a
     cloud from perception. points_world (N, 3) the segment, obstacles_world (M, 3) the rest of the
     map near it (ground, other stones; the ground it hides is filled in, `hidden_ground`, unless
-    ``config.hidden_ground_spacing_m`` is 0); normals from `estimate_normals` toward ``viewpoint`` unless
-    given; the centroid and mass from `estimate_centroid` and `estimate_mass_kg` with ``ground_z_m`` (default: the lowest obstacle
-    point within the segment's footprint, else the segment's lowest point) unless ``centroid_world``
-    (3,) and ``mass_kg`` are given (known stones). A failed execution is
-    retried by calling again with the cloud as it is then (a fresh plan)."""
+    ``config.hidden_ground_spacing_m`` is 0); the centroid and mass from `estimate_centroid` and
+    `estimate_mass_kg` with ``ground_z_m`` (default: `segment_ground_z`) unless ``centroid_world``
+    (3,) and ``mass_kg`` are given (known stones); normals, unless given, from `estimate_normals`
+    toward ``viewpoint`` when one sensor saw the whole segment, else (a map from several sensors
+    or views) away from the centroid. A failed execution is retried by calling again with the
+    cloud as it is then (a fresh plan)."""
     points = _points(points_world, "points_world")
     obstacles = _points(obstacles_world, "obstacles_world")
     if len(points) < 4:
         raise EmptyInputError(f"points_world must hold at least 4 points, got {len(points)}")
-    normals = estimate_normals(points, viewpoint=viewpoint) if normals_world is None else normals_world
     if ground_z_m is None:
-        lower, upper = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
-        under = obstacles[np.all((obstacles[:, :2] >= lower) & (obstacles[:, :2] <= upper), axis=1)] if len(obstacles) else obstacles
-        ground_z_m = float(under[:, 2].min()) if len(under) else float(points[:, 2].min())
+        ground_z_m = segment_ground_z(points, obstacles)
     if centroid_world is None:
         centroid_world = estimate_centroid(points, ground_z_m=ground_z_m)
+    if normals_world is None:
+        normals = (estimate_normals(points, viewpoint=viewpoint) if viewpoint is not None
+                   else estimate_normals(points, interior=centroid_world))
+    else:
+        normals = normals_world
     if mass_kg is None:
         mass_kg = estimate_mass_kg(points, ground_z_m=ground_z_m)
     if config.hidden_ground_spacing_m > 0:
@@ -744,6 +755,24 @@ def plan_segment_grasps(points_world: np.ndarray, obstacles_world: np.ndarray, *
     target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid_world,
                          obstacles_world=obstacles, mass_kg=mass_kg)
     return sample_grasps(target, rng=rng, gripper=gripper, config=config, arm=arm, T_world_base=T_world_base, keep=keep)
+
+
+def segment_ground_z(points_world: np.ndarray, obstacles_world: np.ndarray, *, band_m: float = 0.05,
+                     grow_m: float = 0.3) -> float:
+    """The ground height under a segment (N, 3) lying on it: the median height of the map points
+    (obstacles_world, (M, 3)) within ``grow_m`` of its footprint and no higher than ``band_m``
+    above its lowest point (the ground around its base, not the stones beside it); the segment's
+    lowest point when there are none. The lowest map point, used before, sat 2-3 cm under the
+    ground with 1 cm LiDAR noise, and the hidden ground filled in there let jaws be planned into
+    the true ground."""
+    points = _points(points_world, "points_world")
+    obstacles = _points(obstacles_world, "obstacles_world")
+    lowest = float(points[:, 2].min())
+    if not len(obstacles):
+        return lowest
+    lower, upper = points[:, :2].min(axis=0) - grow_m, points[:, :2].max(axis=0) + grow_m
+    near = np.all((obstacles[:, :2] >= lower) & (obstacles[:, :2] <= upper), axis=1) & (obstacles[:, 2] <= lowest + band_m)
+    return float(np.median(obstacles[near, 2])) if np.any(near) else lowest
 
 
 def hidden_ground(points_world: np.ndarray, obstacles_world: np.ndarray, *, ground_z_m: float,
@@ -796,4 +825,5 @@ __all__ = [
     "hold_torque_nm",
     "plan_segment_grasps",
     "sample_grasps",
+    "segment_ground_z",
 ]

@@ -46,6 +46,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from drystone.errors import InputError
 from drystone.geometry.sampling import (
@@ -94,6 +95,14 @@ class PickPlaceConfig:
     """Poses checked along the placement motion, from the target outward."""
     penetration_tolerance_m: float = 0.015
     """Obstacle points may lie this deep in the held stone (contact at the target, sampling)."""
+    target_sample_clearance_m: float = 0.05
+    """At the target, grasp sample points are drawn only where the stone is exposed: at least
+    this far from the ground and the placed stones (a jaw needs room beside the point), with
+    ``target_sample_min_normal_z``. Hidden points (on the bed, against a neighbour) give no grasp
+    and used to take most of the samples."""
+    target_sample_min_normal_z: float = -0.2
+    """At the target, sample points whose outward normal points further down than this are
+    skipped (the gripper would approach from below)."""
     place_candidates: int = 40
     """Best grasps at the target that are carried to the other end."""
     settle_orientations: int = 8
@@ -127,6 +136,9 @@ class PickPlaceConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise InputError(f"{name} must be a positive integer, got {value!r}")
+        if not (self.target_sample_clearance_m >= 0 and -1.0 <= self.target_sample_min_normal_z <= 1.0):
+            raise InputError("target_sample_clearance_m must be >= 0 and target_sample_min_normal_z in [-1, 1], got "
+                             f"{self.target_sample_clearance_m!r}, {self.target_sample_min_normal_z!r}")
         if not (self.penetration_tolerance_m >= 0 and self.release_height_m >= 0):
             raise InputError("penetration_tolerance_m and release_height_m must be >= 0")
         if not 0 < self.midplane_tolerance_deg < 90:
@@ -323,10 +335,18 @@ class _Planner:
 
     # the target end -----------------------------------------------------------------------
     def place_grasps(self, T_target: np.ndarray, n_place: np.ndarray) -> list[Grasp]:
+        cfg = self.config
         obstacles = self.obstacles(T_target[:3, 3], placed=True)
         target = self.target_at(T_target, obstacles)
-        found = sample_grasps(target, rng=self.rng, gripper=self.heap.gripper, config=self.config.grasp,
-                              arm=self.heap.arm, T_world_base=self.T_world_base)
+        exposed = target.normals_world[:, 2] >= cfg.target_sample_min_normal_z
+        if len(obstacles):
+            distance, _ = cKDTree(obstacles).query(target.points_world, distance_upper_bound=cfg.target_sample_clearance_m)
+            exposed &= distance >= cfg.target_sample_clearance_m
+        if not np.any(exposed):
+            self.target_grasps = target
+            return []
+        found = sample_grasps(target, rng=self.rng, gripper=self.heap.gripper, config=cfg.grasp, arm=self.heap.arm,
+                              T_world_base=self.T_world_base, candidates=np.flatnonzero(exposed), stay_at_candidates=False)
         kept = []
         for grasp in found.grasps:
             if self.approach_free(grasp, T_target, n_place, obstacles):
