@@ -10,8 +10,11 @@ boulders of 0.5-1.9 m; skipped when the folder is absent) are each dropped from 
 orientation onto flat ground and settled in MuJoCo (then held still in the grasp model: `settle_stone`). The map holds ``--views`` partial views (the cabin
 LiDAR 5 m away and 3.5 m up at a random azimuth, the others 4 m away, 3 m up, spread around):
 points on the surface visible from each (Embree rays), 5 mm range noise, 2.5 cm apart, with the
-visible ground around; the underside stays unseen. Normals come from the cloud (PCA), the
-centroid from `estimate_centroid` (the stone is not scanned yet). `sample_grasps` plans; the best
+visible ground around; the underside stays unseen. As in the construction loop, the planner
+gets only the merged map: `plan_segment_grasps` estimates the ground height, the centroid
+(`estimate_centroid`: the stone is not scanned yet) and the normals (PCA, pointing away from the
+centroid); ``--view-normals`` gives it each view's normals oriented toward its own sensor and the
+true ground height instead (the setting of the figures below up to issue 10's third pass). The best
 grasp is executed by `simulate_grasp` (approach, close, lift 0.5 m, tilt 40 deg, one revolution
 at 0.18 rad/s; the lift is 0.2 m more than the stone's length, so that the tilted stone clears the
 ground). A failed grasp is retried from a fresh plan (new samples, the stone where it lies
@@ -73,6 +76,9 @@ def main() -> None:
     parser.add_argument("--closing-force", type=float, default=None, help="N per jaw (default: heap.toml's)")
     parser.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "drystone" / "grasping")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--view-normals", action="store_true",
+                        help="give the planner each view's normals (toward its own sensor) and the true ground height, "
+                             "instead of estimating both from the merged map as the construction loop does")
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from drystone.grasping.gripper import load_heap_config
@@ -114,7 +120,7 @@ def main() -> None:
         # far end does not touch down (a 2 m stone tilted 40 deg reaches 0.65 m below the jaws)
         lift = max(sim_config.lift_height_m, 0.2 + float(np.ptp(vertices, axis=0).max()))
         outcome = _grasp_trials(body, vertices, np.asarray(mesh.faces), rng, replace(sim_config, lift_height_m=lift),
-                                args.attempts, args.views)
+                                args.attempts, args.views, args.view_normals)
         first.append(outcome["first"])
         within.append(outcome["success"])
         failures.update(outcome["failures"])
@@ -272,7 +278,7 @@ def _views(vertices_world, faces, sensors, rng, spacing_m=0.025):
     return points[keep], ground[keep_ground], normals[keep]
 
 
-def _grasp_trials(body, vertices, faces, rng, sim_config, attempts, views):
+def _grasp_trials(body, vertices, faces, rng, sim_config, attempts, views, view_normals=False):
     from drystone.geometry.transforms import make_transform, transform_points
     from drystone.grasping.grasp import plan_segment_grasps
     from drystone.sim.grasp_sim import SimGripper, simulate_grasp
@@ -293,8 +299,8 @@ def _grasp_trials(body, vertices, faces, rng, sim_config, attempts, views):
         centroid = None
         if os.environ.get("GRASP_CENTROID") == "mean":  # A/B: the plain mean of the points
             centroid = np.append(points[:, :2].mean(axis=0), 0.5 * points[:, 2].max())
-        found = plan_segment_grasps(points, ground_points, rng=rng, normals_world=normals, ground_z_m=0.0,
-                                    centroid_world=centroid,
+        known = {"normals_world": normals, "ground_z_m": 0.0} if view_normals else {}
+        found = plan_segment_grasps(points, ground_points, rng=rng, centroid_world=centroid, **known,
                                     gripper=heap.gripper, arm=heap.arm, T_world_base=base, keep=1)
         result["plan_times"].append(time.perf_counter() - start)
         result["attempts"] += 1

@@ -78,3 +78,28 @@ def test_a_placement_motion_into_a_wall_has_no_plan(box_stone, pit_scene):
     plan = plan_pick_and_place(box_stone, current, TARGET, sideways, pit_scene, rng=np.random.default_rng(3),
                                config=FAST, T_world_base=BASE)
     assert not plan.ok and plan.place_grasps == 0 and "placement motion" in plan.reason
+
+
+def test_a_flat_slab_lying_upside_down_is_tipped_over_onto_its_other_side():
+    # A side grasp on the yaw turn's mid-plane of a 12 cm slab reaches into the ground, so the
+    # paper's turn finds nothing; a grasp from above tips it past its edge instead.
+    size = (0.7, 0.45, 0.12)
+    mesh = trimesh.creation.box(size).subdivide().subdivide()
+    slab = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="slab").stone
+    flat = Scene.flat_ground((-3.0, -3.0), (4.0, 3.0), cell_m=0.25)
+    R_wall = slab.T_source_stone[:3, :3].T  # the slab lying flat in the stone frame's terms
+    target = make_transform(R_wall, [0.0, 0.0, 0.5 * size[2]])
+    # straight ahead of the slew axis: the tip about a horizontal axis across the arm is a pitch
+    current = make_transform(rotation_about_axis([1.0, 0.0, 0.0], math.pi) @ R_wall, [-1.0, -1.0, 0.5 * size[2]])
+    plan = plan_pick_and_place(slab, current, target, [0.0, 0.0, 1.0], flat, rng=np.random.default_rng(4),
+                               config=FAST, T_world_base=BASE)
+    assert plan.ok, plan.reason
+    turn = plan.reorientation
+    assert turn is not None and turn.yaw_rad == 0.0 and abs(turn.tip_rad) == pytest.approx(math.radians(FAST.tip_angle_deg))
+    assert turn.leg.pick.T_world_ee[2, 2] >= math.cos(math.radians(FAST.tip_from_above_deg))  # picked from above
+    # it settled tipped (on its edge or its other side), and from there one grasp reaches the target
+    up_before = current[:3, :3].T @ [0.0, 0.0, 1.0]
+    up_after = turn.T_world_intermediate[:3, :3].T @ [0.0, 0.0, 1.0]
+    assert up_before @ up_after < math.cos(math.radians(60))
+    assert np.allclose(plan.placement.T_world_pick, turn.T_world_intermediate)
+    assert np.allclose(target @ plan.placement.T_stone_ee, plan.placement.place.T_world_ee, atol=1e-9)

@@ -27,6 +27,17 @@ the intermediate pose's support lands on the ground where the stone stood. The y
 angle about the axis from m to e_z. The stone is lifted, turned, lowered until it touches the
 ground, released and settled by physics; the pose it settles in is planned from again.
 
+Tip-over (not in the paper): a flat stone lying upside down relative to its target has no grasp
+on the yaw turn's mid-plane (a horizontal plane through its middle) that stays out of the ground.
+When no yaw turn leads to a direct grasp, a grasp from above turns the stone about the jaws'
+closing axis by ``tip_angle_deg`` (the wrist's pitch; 100 deg by default, past the edge) and
+releases it low over the ground; physics settles it, on its edge or its other side, and the
+placement is planned from there.
+
+At the target, grasp sample points are drawn only on the stone's exposed surface (clear of the
+ground and the placed stones by ``target_sample_clearance_m``, normals not facing down): about
+three quarters of a stone set in a course is hidden.
+
 Collision at the target and along the placement motion: obstacle points of the scene (ground and
 placed stones, sampled at ``obstacle_spacing_m``) must stay outside the gripper boxes by the grasp
 margin, and out of the held stone (its signed distance field) deeper than
@@ -70,7 +81,7 @@ from drystone.grasping.grasp import (
     grasp_distance,
     sample_grasps,
 )
-from drystone.grasping.gripper import HeapConfig, points_in_gripper
+from drystone.grasping.gripper import HeapConfig, gripper_boxes, points_in_gripper
 from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -120,6 +131,14 @@ class PickPlaceConfig:
     """Settled poses tried, closest first, before giving up."""
     max_reorientation_grasps: int = 6
     """Reorientation grasps tried per intermediate pose, best first."""
+    tip_angle_deg: float = 100.0
+    """Tip-over (when no turn about the wrist's yaw leads to a direct grasp; not in the paper): a
+    grasp from above turns the stone this far about the jaws' closing axis, within the wrist's
+    pitch range, and releases it low over the ground, past its edge: it settles on its other side.
+    A flat stone stored upside down relative to its target has no grasp on the yaw turn's mid-plane
+    that stays out of the ground (on the demo wall 3 of the first 5 planned placements)."""
+    tip_from_above_deg: float = 30.0
+    """Tip-over grasps approach within this of vertical (the closing axis is then nearly horizontal)."""
     settle_cell_m: float = 0.15
     """Cell of the local height field the stone settles on (the scene's ground resampled)."""
     physics: PhysicsConfig = field(default_factory=lambda: PhysicsConfig(max_time_s=5.0))
@@ -141,6 +160,9 @@ class PickPlaceConfig:
                              f"{self.target_sample_clearance_m!r}, {self.target_sample_min_normal_z!r}")
         if not (self.penetration_tolerance_m >= 0 and self.release_height_m >= 0):
             raise InputError("penetration_tolerance_m and release_height_m must be >= 0")
+        if not (0 < self.tip_angle_deg < 180 and 0 <= self.tip_from_above_deg < 90):
+            raise InputError(f"tip_angle_deg must be in (0, 180) and tip_from_above_deg in [0, 90), got "
+                             f"{self.tip_angle_deg!r}, {self.tip_from_above_deg!r}")
         if not 0 < self.midplane_tolerance_deg < 90:
             raise InputError(f"midplane_tolerance_deg must be in (0, 90), got {self.midplane_tolerance_deg}")
 
@@ -163,12 +185,15 @@ class PickPlaceLeg:
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Reorientation:
-    """The turn of a stone into an intermediate pose on the ground."""
+    """The turn of a stone into an intermediate pose on the ground: about the wrist's yaw (the
+    paper's) or, failing that, a tip-over about the closing axis."""
 
     leg: PickPlaceLeg
     """Pick at the current pose, release after the yaw turn (T_world_place: the planned release)."""
     yaw_rad: float
-    """Signed turn about the wrist's yaw axis (EE z) while the stone is held."""
+    """Signed turn about the wrist's yaw axis (EE z) while the stone is held (0 for a tip-over)."""
+    tip_rad: float = 0.0
+    """Signed turn about the jaws' closing axis (EE y) of a tip-over (0 for a yaw turn)."""
     T_world_preferred_intermediate: np.ndarray
     """(4, 4) the settled pose chosen for its grasp closest to the preferred placement grasp."""
     T_world_intermediate: np.ndarray
@@ -291,6 +316,8 @@ def plan_pick_and_place(stone, T_world_current: np.ndarray, T_world_target: np.n
         return done(ok=True, reason="", legs=(leg,))
 
     reorientation, final = planner.reorient(T_current, T_target, place, convex_parts)
+    if reorientation is None:
+        reorientation, final = planner.tip_over(T_current, T_target, place, convex_parts)
     if reorientation is None:
         return done(ok=False, reason="no direct grasp valid at both ends, and no reorientation led to one "
                                      f"({planner.diagnostics})")
@@ -521,6 +548,64 @@ class _Planner:
                 break
         self.diagnostics += "] "
         return None
+
+
+    def gripper_lift(self, T_world_ee: np.ndarray, opening_m: float, ground: np.ndarray) -> float:
+        """How far the gripper at ``T_world_ee`` must rise for its boxes to clear the ground points
+        under them by the collision margin (a tipped gripper's palm dips toward the ground; the
+        stone is then released a little higher)."""
+        centres, half = gripper_boxes(self.heap.gripper, opening_m)
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+        corners = (centres[:, None, :] + signs[None] * half[:, None, :]).reshape(-1, 3)
+        corners = transform_points(T_world_ee, corners)
+        if not len(ground):
+            return 0.0
+        lower, upper = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
+        under = ground[np.all((ground[:, :2] >= lower) & (ground[:, :2] <= upper), axis=1)]
+        if not len(under):
+            return 0.0
+        return max(0.0, float(under[:, 2].max()) + 1.5 * self.config.grasp.collision_margin_m - float(corners[:, 2].min()))
+
+    def tip_over(self, T_current, T_target, place: list[Grasp], convex_parts):
+        """A grasp from above turns the stone by ``tip_angle_deg`` about the closing axis and
+        releases it low over the ground; physics settles it; a direct grasp from there to the
+        target makes the plan (config docstring)."""
+        cfg = self.config
+        parts = convex_parts(self.stone) if convex_parts is not None else _default_parts(self.stone)
+        ground = self.obstacles(T_current[:3, 3], placed=False)
+        target_current = self.target_at(T_current, ground)
+        found = sample_grasps(target_current, rng=self.rng, gripper=self.heap.gripper, config=cfg.grasp,
+                              arm=self.heap.arm, T_world_base=self.T_world_base)
+        from_above = math.cos(math.radians(cfg.tip_from_above_deg))
+        grasps = [g for g in found.grasps if g.T_world_ee[2, 2] >= from_above]
+        self.diagnostics += f"tip-over: {len(grasps)} grasps from above"
+        tried = 0
+        with PhysicsWorld.from_height_field(self.local_ground(T_current[:3, 3]), [], config=cfg.physics) as world:
+            for grasp in grasps:
+                for sign in (1.0, -1.0):
+                    angle = sign * math.radians(cfg.tip_angle_deg)
+                    R_turn = rotation_about_axis(grasp.T_world_ee[:3, 1], angle)
+                    pivot = grasp.T_world_ee[:3, 3]
+                    T_release = self.lowered(make_transform(R_turn, pivot - R_turn @ pivot) @ T_current, ground)
+                    T_stone_ee = invert_transform(T_current) @ grasp.T_world_ee
+                    T_release[2, 3] += self.gripper_lift(T_release @ T_stone_ee, grasp.opening_m, ground)
+                    if self.check_at(T_release, T_stone_ee, grasp.opening_m, self.target_at(T_release, ground)) is None:
+                        continue
+                    tried += 1
+                    result = world.settle([RigidBody.from_stone(self.stone, T_release, convex_parts=parts)])
+                    T_intermediate = result.T_world_body_final[0]
+                    final = self.direct(T_intermediate, T_target, place)
+                    if final is not None:
+                        leg = PickPlaceLeg(T_world_pick=T_current, T_world_place=T_release, pick=grasp,
+                                           place=grasp.moved(T_release @ invert_transform(T_current)),
+                                           T_stone_ee=T_stone_ee)
+                        return Reorientation(leg=leg, yaw_rad=0.0, tip_rad=angle, T_world_preferred_intermediate=T_intermediate,
+                                             T_world_intermediate=T_intermediate, preferred_place=place[0]), final
+                    if tried >= cfg.max_reorientation_grasps:
+                        self.diagnostics += f", {tried} released, none led to a direct grasp"
+                        return None, None
+        self.diagnostics += f", {tried} released, none led to a direct grasp"
+        return None, None
 
 
 class _GroundOnly:
