@@ -6,7 +6,9 @@ A 15 m straight freestanding wall (the paper's section: 1.7 m mean thickness, 3 
 partially built first course of ``--course`` generated stones, and ``--stones`` other generated
 stones in the inventory (fixed seeds). One iteration of `drystone.planning.planner.plan`:
 seeding, TICR on every seed, the top n_top through physics (twice), the subset, the approach
-directions. Prints wall-clock time per stage, candidates at each stage and the placements.
+directions (the subset stage includes the robustness check's releases and re-solves,
+PlannerConfig.robustness; ``--releases 0`` turns it off). Prints wall-clock time per stage,
+candidates at each stage and the placements.
 The paper: about 4.8 min per iteration and about 4 placements per iteration on 15 m walls;
 goals: under 2.5 min per iteration on 2 cores and at least 4 compatible placements.
 """
@@ -14,6 +16,7 @@ goals: under 2.5 min per iteration on 2 cores and at least 4 compatible placemen
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -25,6 +28,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--seeds", type=int, default=20_000)
     parser.add_argument("--top", type=int, default=5_000)
+    parser.add_argument("--releases", type=int, default=None, help="robustness check releases (0: off; default: the config's)")
     args = parser.parse_args()
 
     from drystone.construction.inventory import digitize_generated
@@ -52,6 +56,8 @@ def main() -> None:
           f"{len(inventory)} stones in the inventory, convex parts made (once per stone, not part of an iteration)")
 
     config = PlannerConfig(seeding=SeedingConfig(max_seeds=args.seeds), top=args.top)
+    if args.releases is not None:
+        config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, releases=args.releases))
     start = time.perf_counter()
     result = plan(scene, wall, inventory, config=config, parts=parts, executor=LocalExecutor(args.workers))
     total = time.perf_counter() - start

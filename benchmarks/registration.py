@@ -2,6 +2,7 @@
 of one planner iteration's registration plus physics check.
 
     python benchmarks/registration.py [--seeds 10000] [--timing-seeds 20000] [--top 5000] [--workers 2]
+                                      [--release-seeds 0] [--release-top 600] [--releases 4]
 
 On a partially built freestanding wall (generated stones, fixed seed: a first course laid from
 ``--course`` of them, ``--stones`` others in the inventory) the rim and the seeds are computed once.
@@ -12,7 +13,13 @@ Then:
 2. the planner's sequence on ``--timing-seeds`` seeds: TICR on all, sorted by foot-point RMSE, the
    top ``--top`` through physics, then the second pass (the paper ran the sequence twice per
    planner iteration; goal for one pass: under 2 min on 2 cores; the paper took ~4.8 min for its
-   whole solver iteration).
+   whole solver iteration);
+3. with ``--release-seeds`` > 0 (off by default): the survivors of the planner's sequence on that
+   many seeds (top ``--release-top``, one pass: ``drystone run``'s demo sizes) are each released
+   ``--releases`` times under the demo's execution error (3 cm, 3 deg; vertical back-off, 3 s),
+   and the share of releases that end 30 cm / 30 deg away (the loop's "fell" / "settled badly")
+   is printed, with what the robustness check (PlannerConfig.robustness: 10 cm / 10 deg in any of
+   the first 3 releases) would reject and the falls left in the held-out last release.
 
 Prints candidates registered per second per core, where registration stopped and why, and the
 survival rates. Run it on an otherwise idle machine: the timings use every worker given.
@@ -36,6 +43,9 @@ def main() -> None:
     parser.add_argument("--stones", type=int, default=40, help="stones in the inventory (paper: 20 to 40)")
     parser.add_argument("--course", type=int, default=20, help="stones the first course is laid from")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument("--release-seeds", type=int, default=0, help="seeds of the release-error test (0: skip)")
+    parser.add_argument("--release-top", type=int, default=600, help="n_top of the release-error test")
+    parser.add_argument("--releases", type=int, default=4, help="releases per survivor in the release-error test")
     args = parser.parse_args()
 
     from drystone.construction.inventory import digitize_generated
@@ -122,6 +132,48 @@ def main() -> None:
         once = checked.survived & (checked.passes == 1)
         print(f"  survived: {int(once.sum())} after pass 1, {int(checked.survived.sum())} after pass 2 "
               f"({100 * checked.survived.mean():.1f} % of the top {len(checked)})")
+
+    if args.release_seeds:
+        _release_test(args, inventory, scene, seeds, space, world, parts, samples)
+
+
+def _release_test(args, inventory, scene, seeds, space, world, parts, samples) -> None:
+    """Part 3 (module docstring)."""
+    from drystone.planning.physics_check import RobustnessConfig, check_candidates, register_and_check
+    from drystone.planning.physics_check import physics_world as make_world
+    from drystone.sim.execution import back_off, perturbed_pose
+    from drystone.sim.physics import PhysicsConfig
+
+    count, releases = min(args.release_seeds, len(seeds)), args.releases
+    print(f"\n3. release error: {count} seeds, top {args.release_top} through physics, each survivor released {releases} times")
+    checked = register_and_check(inventory, seeds.stone_index[:count], seeds.T_world_stone[:count], space, world, parts,
+                                 top=args.release_top, passes=1, samples=samples, workers=args.workers)
+    survivors = np.flatnonzero(checked.survived)
+    error = RobustnessConfig().execution
+    loose = make_world(scene, parts, config=PhysicsConfig(survive_translation_m=0.3, survive_rotation_deg=30.0, max_time_s=3.0))
+    obstacles = [(p.stone.distance_field, p.T_world_stone) for p in scene.placed]
+    rng = np.random.default_rng(7)
+    index, poses = [], []
+    for k in survivors:
+        stone = inventory[int(checked.stone_index[k])]
+        for _ in range(releases):
+            T = perturbed_pose(checked.T_world_stone[k], rng=rng, config=error)
+            T, _ = back_off(stone.low_vertices, T, np.array([0.0, 0.0, 1.0]), obstacles, lambda xy: np.zeros(len(xy)), config=error)
+            index.append(int(checked.stone_index[k]))
+            poses.append(T)
+    start = time.perf_counter()
+    drops = check_candidates(loose, inventory, np.array(index, dtype=np.int64), np.array(poses), parts, workers=args.workers)
+    moved = np.array([d.translation_m for d in drops]).reshape(-1, releases)
+    turned = np.array([d.rotation_deg for d in drops]).reshape(-1, releases)
+    fell = (moved > 0.3) | (turned > 30.0)
+    print(f"  {len(survivors)} survivors of {len(checked)}; releases that fell (30 cm / 30 deg): {100 * fell.mean():.1f} % "
+          f"({time.perf_counter() - start:.0f} s)")
+    if releases >= 2:
+        shown = min(3, releases - 1)
+        fragile = ((moved[:, :shown] > 0.1) | (turned[:, :shown] > 10.0)).any(axis=1)
+        print(f"  failing (10 cm / 10 deg) any of the first {shown}: {100 * fragile.mean():.1f} % of the survivors; falls in the "
+              f"other releases: {100 * fell[~fragile, shown:].mean() if (~fragile).any() else 0:.1f} % of the others, "
+              f"{100 * fell[fragile, shown:].mean() if fragile.any() else 0:.1f} % of those")
 
 
 if __name__ == "__main__":

@@ -64,3 +64,36 @@ def test_placements_serialise_with_a_quaternion_of_their_rotation(planned):
                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     np.testing.assert_allclose(R, np.array(record["T_world_stone"])[:3, :3], atol=1e-9)
     assert record["position_m"] == record["T_world_stone"][0][3:] + record["T_world_stone"][1][3:] + record["T_world_stone"][2][3:]
+
+
+def test_fragile_chosen_placements_are_rejected_and_the_subset_solved_again(planned, monkeypatch):
+    """The robustness check (PlannerConfig.robustness): a placement that fails its releases is
+    excluded, the subset is solved again without it, and its seed keeps the reason "fragile"."""
+    import drystone.planning.planner as planner
+
+    stones, plain = planned
+    wall = wall_from_design(WallDesign(name="low", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    fragile_stone = plain.placements[0].stone_id  # the fittest choice of the unmodified run
+    index = [s.id for s in stones].index(fragile_stone)
+    checked = []
+
+    def release_check(world, scene, inventory, stone_index, T_world_stone, parts, *, rng, config, executor):
+        checked.append(len(stone_index))
+        return np.where(np.asarray(stone_index) == index, config.releases, 0)  # every release of that stone falls
+
+    monkeypatch.setattr(planner, "release_check", release_check)
+    result = plan(scene, wall, stones, config=PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300)),
+                  executor=LocalExecutor(1))
+    assert result.ok and fragile_stone not in [p.stone_id for p in result.placements]
+    fragile = result.rejected("fragile")
+    assert len(fragile) == result.counts["fragile"] >= 1
+    assert np.all(result.seed_stone[fragile] == index)
+    assert len(checked) >= 2  # checked, found fragile, solved again, checked the new choice
+    assert result.counts["release-checked"] == sum(checked)
+
+
+def test_the_robust_placements_of_boxes_on_the_ground_all_pass_the_check(planned):
+    _, result = planned
+    assert result.counts["fragile"] == 0 and result.counts["release-checked"] >= result.counts["chosen"]

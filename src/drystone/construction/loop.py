@@ -63,7 +63,7 @@ from drystone.geometry.transforms import (
     transform_points,
 )
 from drystone.planning.executor import LocalExecutor
-from drystone.planning.physics_check import ConvexPartsCache
+from drystone.planning.physics_check import ConvexPartsCache, RobustnessConfig
 from drystone.planning.planner import REJECTIONS, PlannerConfig, PlanResult, plan
 from drystone.planning.rim import find_rim
 from drystone.planning.scene import PlacedStone, Scene
@@ -189,8 +189,10 @@ class BuildConfig:
         return cls(**values)
 
     def planner(self) -> PlannerConfig:
+        # the robustness check releases the chosen placements with this build's own execution error
         return PlannerConfig(seeding=SeedingConfig(max_seeds=self.planner_seeds), top=self.planner_top,
-                             passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed)
+                             passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed,
+                             robustness=RobustnessConfig(execution=self.execution))
 
 
 @dataclass(frozen=True, kw_only=True)

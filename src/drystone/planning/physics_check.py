@@ -10,6 +10,13 @@ The sequence (:func:`register_and_check`): register every seed by TICR, sort by 
 drop the top n_top; then, for the second pass, register again the dropped candidates that moved,
 starting from where the physics left them (the stone's own way toward rest), and drop those
 again. A candidate survives if either pass's drop survived.
+
+The robustness check (:func:`release_check`, not in the paper): a placement the physics check
+passes was dropped exactly at its registered pose, but a machine releases it a few centimetres
+and degrees off (`drystone.sim.execution`). Each placement is released a few times under sampled
+execution error, backed off vertically until clear (as the machine lowering it stops at first
+contact), and the releases after which it moved or turned past a threshold are counted; the
+planner rejects the placements that fail too many (PlannerConfig.robustness).
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import hashlib
 import io
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +36,8 @@ from drystone.planning.executor import Executor, LocalExecutor
 from drystone.planning.registration import RegistrationConfig, SearchSpace, register_batch
 from drystone.planning.scene import Scene
 from drystone.sim.convex import convex_parts
-from drystone.sim.physics import DropResult, PhysicsConfig, PhysicsWorld, RigidBody
+from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
+from drystone.sim.physics import DropResult, HeightField, PhysicsConfig, PhysicsWorld, RigidBody
 from drystone.stones.record import Stone
 
 
@@ -216,3 +224,120 @@ def register_and_check(
                 drops[k] = d
     return CheckedCandidates(seed_index=chosen, stone_index=stone_index[chosen], T_world_stone=poses, rmse_m=rmse,
                              contacts=contacts, penetration_m=penetration, survived=survived, passes=pass_of, drops=tuple(drops))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobustnessConfig:
+    """The robustness check of chosen placements (module docstring; not in the paper).
+
+    Chosen on the registration benchmark's scene (``benchmarks/registration.py --release-seeds 3000``,
+    its part 3: the first 3000 seeds, the top 600 through physics, one pass, as ``drystone run``
+    plans; every survivor released 4 times with the demo's 3 cm / 3 deg error, vertical back-off,
+    3 s simulated; each TICR setting through the same steps). Per
+    release, 22-26 % of the survivors moved 30 cm or turned 30 deg (the loop's "fell" / "settled
+    badly"), whatever the TICR settings: 25.5 % with d_c 1 cm, single early drop, last iterate
+    (231 survivors); 24.9 % with d_c 3 mm alone (231); 24.7 % keep_best_balanced alone (228);
+    24.2 % the staged drops alone (220); 22.1 % all three (285). Rejecting the survivors that failed
+    (10 cm / 10 deg) any of their first 3 releases rejected 43-54 % of them and left 0.9-4.9 % falls
+    in the held-out 4th release (1.9 % old settings, 4.9 % all three); 2 releases left 2.5-7.9 %.
+    The 30 cm / 30 deg threshold as the failure test rejected fewer (34-38 %) and left 3.4-5.6 %.
+
+    In the closed loop (``drystone run``, seed 0, stand-in grasp, these RegistrationConfig
+    defaults; loaded machine, one worker): with the check 14 stones released, none fell or settled
+    badly, 14 in the wall, global checks min FS sliding 1.69 and overturning 6.48, void ratio 0.56;
+    the check rejected 32 of 52 checked placements, mostly in the later iterations, and the run
+    stopped when every choice was fragile or had no approach. Without it: 18 released, 2 settled
+    badly and were taken out, 16 in the wall, FS sliding 0.21 and overturning 0.60 (the wall's top
+    unstable), void ratio 0.46. Before both (another code state, old TICR defaults): 4 of 22 taken out.
+
+    Cost: releases x the chosen placements per round, a few tens of drops per planner iteration
+    (it added 0.5-6 s per planner iteration to the subset stage in those runs, loaded)."""
+
+    releases: int = 3
+    """Releases per checked placement (0: no check)."""
+    max_failures: int = 0
+    """A placement that fails more releases than this is rejected ("fragile")."""
+    fail_distance_m: float = 0.1
+    """A release after which the stone's centroid moved this far has failed."""
+    fail_rotation_deg: float = 10.0
+    """A release after which the stone turned this far has failed."""
+    time_s: float = 3.0
+    """Simulated seconds per release (the construction loop settles for 3 s)."""
+    rounds: int = 4
+    """Subset solves: after each, the newly chosen placements are checked and the fragile ones
+    excluded; the fragile ones of the last round are dropped without another solve."""
+    execution: ExecutionErrorConfig = field(
+        default_factory=lambda: ExecutionErrorConfig(position_sigma_m=0.03, rotation_sigma_deg=3.0))
+    """The sampled release error: the demo's (`drystone run`: 3 cm, 3 deg). A loop with another
+    machine error should pass its own."""
+
+    def __post_init__(self) -> None:
+        if self.releases < 0 or self.max_failures < 0 or self.rounds < 1:
+            raise InputError(f"releases and max_failures must be >= 0 and rounds >= 1, got {self.releases}, "
+                             f"{self.max_failures} and {self.rounds}")
+        for name in ("fail_distance_m", "fail_rotation_deg", "time_s"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be positive, got {value}")
+
+
+def release_world(scene: Scene, parts: ConvexPartsCache, *, physics: PhysicsConfig = PhysicsConfig(),
+                  config: RobustnessConfig = RobustnessConfig()) -> PhysicsWorld:
+    """The scene's static world with the robustness check's thresholds and time limit."""
+    return physics_world(scene, parts, config=replace(physics, survive_translation_m=config.fail_distance_m,
+                                                      survive_rotation_deg=config.fail_rotation_deg, max_time_s=config.time_s))
+
+
+def release_check(
+    world: PhysicsWorld,
+    scene: Scene,
+    stones: Sequence[Stone],
+    stone_index: np.ndarray,
+    T_world_stone: np.ndarray,
+    parts: ConvexPartsCache,
+    *,
+    rng: np.random.Generator,
+    config: RobustnessConfig = RobustnessConfig(),
+    executor: Executor | None = None,
+) -> np.ndarray:
+    """(N,) int64: how many of ``config.releases`` releases of each placement failed.
+
+    Each release: the planned pose ``T_world_stone[i]`` moved by sampled execution error
+    (`perturbed_pose`), backed off vertically until it clears the scene's ground and placed stones
+    (`back_off`), dropped in ``world`` (:func:`release_world`: its thresholds are the failure
+    thresholds); failed = passed a threshold or the solver diverged.
+    """
+    stone_index = np.asarray(stone_index, dtype=np.int64)
+    T_world_stone = np.asarray(T_world_stone, dtype=float)
+    if stone_index.ndim != 1 or T_world_stone.shape != (len(stone_index), 4, 4):
+        raise InputError(f"stone_index must be (N,) and T_world_stone (N, 4, 4), got {stone_index.shape} and {T_world_stone.shape}")
+    count, releases = len(stone_index), config.releases
+    if count == 0 or releases == 0:
+        return np.zeros(count, dtype=np.int64)
+    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
+    obstacles = [(p.stone.distance_field, p.T_world_stone) for p in scene.placed]
+    up = np.array([0.0, 0.0, 1.0])
+    poses = np.empty((count * releases, 4, 4))
+    for i in range(count):
+        points = stones[int(stone_index[i])].low_vertices
+        for k in range(releases):
+            T = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
+            poses[i * releases + k], _ = back_off(points, T, up, obstacles, lambda xy: _ground_height(ground, xy),
+                                                  config=config.execution)
+    drops = check_candidates(world, stones, np.repeat(stone_index, releases), poses, parts, executor=executor)
+    failed = np.array([not d.survived for d in drops], dtype=bool).reshape(count, releases)
+    return failed.sum(axis=1).astype(np.int64)
+
+
+def _ground_height(ground: HeightField, xy: np.ndarray) -> np.ndarray:
+    """Bilinear height of the ground at world (x, y), clamped to the grid."""
+    heights = ground.heights_m
+    u = (np.asarray(xy, dtype=float) - np.asarray(ground.origin_xy_m)) / ground.cell_m
+    nx, ny = heights.shape
+    u[:, 0] = np.clip(u[:, 0], 0.0, nx - 1.0)
+    u[:, 1] = np.clip(u[:, 1], 0.0, ny - 1.0)
+    i = np.minimum(np.floor(u[:, 0]).astype(int), nx - 2)
+    j = np.minimum(np.floor(u[:, 1]).astype(int), ny - 2)
+    a, b = u[:, 0] - i, u[:, 1] - j
+    return ((1 - a) * (1 - b) * heights[i, j] + a * (1 - b) * heights[i + 1, j] + (1 - a) * b * heights[i, j + 1]
+            + a * b * heights[i + 1, j + 1])

@@ -8,7 +8,10 @@ Stages, each timed, each rejected candidate keeping the stage and the reason tha
    the physics engine, the sequence run twice (Eq. 7-9, paper S6);
 3. classification of the survivors (the placeability classifier, when one is given: a callable
    from candidates to probabilities; without one every survivor has probability 1);
-4. the compatible subset of largest total fitness (Eq. 10-11);
+4. the compatible subset of largest total fitness (Eq. 10-11), then the robustness check (not in
+   the paper): each chosen placement is released a few times under sampled execution error
+   (`drystone.planning.physics_check.release_check`); the fragile ones are excluded and the
+   subset solved again (PlannerConfig.robustness; timed with the subset);
 5. the approach direction n_place of each chosen placement.
 
 Independent work (registration batches, physics drops) runs on an executor
@@ -26,7 +29,14 @@ import numpy as np
 from drystone.errors import InputError
 from drystone.planning.approach import ApproachConfig, approach_directions
 from drystone.planning.executor import Executor, LocalExecutor
-from drystone.planning.physics_check import ConvexPartsCache, physics_world, register_and_check
+from drystone.planning.physics_check import (
+    ConvexPartsCache,
+    RobustnessConfig,
+    physics_world,
+    register_and_check,
+    release_check,
+    release_world,
+)
 from drystone.planning.registration import RegistrationConfig, search_space, stone_samples
 from drystone.planning.rim import Rim, RimConfig, find_rim
 from drystone.planning.scene import Scene
@@ -39,11 +49,12 @@ from drystone.stones.record import Stone
 STAGES = ("seeding", "registration and physics", "classification", "subset", "approach")
 """The planner's stages, in order (PlanResult.timings_s keys)."""
 
-REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach")
+REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile")
 """Why a seed did not become a placement (PlanResult.rejection, by code): 0 it did; not among
 the n_top best registrations by RMSE; still penetrating a rigid object after registration; moved
 or turned past the physics thresholds; classified not placeable; incompatible with a fitter
-chosen candidate (subset selection); no free approach direction."""
+chosen candidate (subset selection); no free approach direction; chosen, but it failed too many
+releases under sampled execution error (the robustness check, PlannerConfig.robustness)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +67,8 @@ class PlannerConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     subset: SubsetConfig = field(default_factory=SubsetConfig)
     approach: ApproachConfig = field(default_factory=ApproachConfig)
+    robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
+    """The robustness check of the chosen placements (not in the paper; ``releases=0`` turns it off)."""
     top: int = 5_000
     """n_top: registered candidates sent to the physics check (paper)."""
     passes: int = 2
@@ -111,7 +124,8 @@ class PlanResult:
     timings_s: dict[str, float]
     """Wall-clock seconds per stage (STAGES)."""
     counts: dict[str, int]
-    """Candidates at each stage: seeds, physics-checked, survived, placeable, chosen."""
+    """Candidates at each stage: seeds, physics-checked, survived, placeable, release-checked (by the
+    robustness check), fragile (rejected by it), chosen."""
     stone_ids: tuple[str, ...]
     """The inventory's stone ids, indexed by ``seed_stone``."""
     seed_stone: np.ndarray
@@ -177,7 +191,8 @@ def plan(
     timings["seeding"] = time.perf_counter() - start
     count = len(seeds)
     rejection = np.full(count, REJECTIONS.index("not in top n_top"), dtype=np.int8)
-    counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "chosen": 0}
+    counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "release-checked": 0, "fragile": 0,
+              "chosen": 0}
 
     candidates: dict[str, np.ndarray] = {}
 
@@ -233,9 +248,17 @@ def plan(
     candidates["candidate_fitness"][keep] = fitness
     conflicts = candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset)
     subset = select_subset(fitness, conflicts, config=config.subset)
+    fragile = np.zeros(len(keep), dtype=bool)
+    if config.robustness.releases:
+        subset, fragile = _robust_subset(subset, fitness, conflicts, keep, checked, scene, inventory, parts, executor, config)
+        counts["release-checked"] = int(fragile.sum()) + int(subset.checked)
+        counts["fragile"] = int(fragile.sum())
     chosen = keep[subset.chosen]
     rejection[checked.seed_index[keep]] = REJECTIONS.index("conflict")
+    rejection[checked.seed_index[keep[fragile]]] = REJECTIONS.index("fragile")
     timings["subset"] = time.perf_counter() - start
+    if len(chosen) == 0:
+        return result((), "every chosen placement failed the robustness check", subset.method, subset.gap)
 
     start = time.perf_counter()
     chosen_stones = [inventory[int(i)] for i in checked.stone_index[chosen]]
@@ -255,6 +278,44 @@ def plan(
                                     probability=float(probability[placeable][subset.chosen[k]])))
     counts["chosen"] = len(placements)
     return result(tuple(placements), "no chosen placement has a free approach direction", subset.method, subset.gap)
+
+
+@dataclass(frozen=True)
+class _RobustSubset:
+    """The last subset solved in the robustness rounds, only its robust placements."""
+
+    chosen: np.ndarray
+    method: str
+    gap: float
+    checked: int
+    """Release-checked placements that passed."""
+
+
+def _robust_subset(subset, fitness: np.ndarray, conflicts: np.ndarray, keep: np.ndarray, checked, scene: Scene,
+                   inventory: list[Stone], parts: ConvexPartsCache, executor: Executor,
+                   config: PlannerConfig) -> tuple[_RobustSubset, np.ndarray]:
+    """The robustness rounds (PlannerConfig.robustness): check the newly chosen placements of the
+    subset, exclude the fragile ones (fitness 0: never chosen) and solve again. Returns the final
+    subset (fragile placements of the last round dropped) and the (len(keep),) fragile mask."""
+    robust = config.robustness
+    world = release_world(scene, parts, physics=config.physics, config=robust)
+    rng = np.random.default_rng([config.seed, 5])
+    verdict = np.zeros(len(keep), dtype=np.int8)  # 0 unchecked, 1 robust, -1 fragile
+    weights = fitness.copy()
+    for round_ in range(robust.rounds):
+        new = subset.chosen[verdict[subset.chosen] == 0]
+        if len(new):
+            failures = release_check(world, scene, inventory, checked.stone_index[keep[new]], checked.T_world_stone[keep[new]],
+                                     parts, rng=rng, config=robust, executor=executor)
+            verdict[new] = np.where(failures > robust.max_failures, -1, 1)
+        if not (verdict[subset.chosen] == -1).any() or round_ == robust.rounds - 1:
+            break
+        weights[verdict == -1] = 0.0
+        subset = select_subset(weights, conflicts, config=config.subset)
+    world.close()
+    chosen = subset.chosen[verdict[subset.chosen] == 1]
+    return (_RobustSubset(chosen=chosen, method=subset.method, gap=subset.gap, checked=int((verdict == 1).sum())),
+            verdict == -1)
 
 
 def _quaternion(R: np.ndarray) -> list[float]:

@@ -86,14 +86,17 @@ class RegistrationConfig:
     """Pose error (position m, sin of angle) between iterations below which registration stops (paper)."""
     match_distance_m: float = 0.3
     """d_i: foot points farther than this from their sample point are ignored."""
-    contact_distance_m: float = 0.01
+    contact_distance_m: float = 0.003
     """d_c: sample points this close to a rigid object (or inside it) are contacts. The paper
     gives no value. Physics survival of TICR results (benchmarks/registration.py setting, every
     registered seed dropped, two samples of 600 seeds: the best-matched and seeds 8000-8599):
     d_c = 1 cm 38.7 % and 21.0 %, 5 mm 42.3 % and 21.8 %, 3 mm 47.8 % and 23.3 %, 2 mm 48.8 % and
     24.5 %; earlier, 2 cm 22 % versus 1 cm 26 % of 400 seeds. A stone "resting" on supports a few
     millimetres away still tilts past the physics check's 2 degrees as it settles onto them; 3 mm
-    keeps a margin over the trilinear interpolation error of the 5 cm scene grid."""
+    keeps a margin over the trilinear interpolation error of the 5 cm scene grid. Not more fragile
+    under execution error: survivors of 3000 seeds (top 600, one pass) released 4 times with 3 cm /
+    3 deg error fell (30 cm / 30 deg) in 24.9 % of releases at 3 mm, 25.5 % at 1 cm
+    (physics_check.RobustnessConfig)."""
     clearance_m: float = 0.0
     """Gap the zero-penetration rows keep from rigid objects (0: touching allowed, the paper)."""
     penetration_allowance_m: float = 0.1
@@ -114,7 +117,7 @@ class RegistrationConfig:
     gets out in two steps instead of five)."""
     batch_size: int = 256
     """Candidates registered together (memory grows as batch_size x max_sample_points)."""
-    early_drops: tuple[tuple[int, float], ...] = ((8, 2.0),)
+    early_drops: tuple[tuple[int, float], ...] = ((3, 2.5), (6, 1.6), (12, 1.25))
     """With ``keep_fraction`` < 1 (:func:`register_batch`): at each (iteration, margin) every
     batch stops the candidates outside its best margin x keep_fraction by (penetrating,
     foot-point RMSE), as RegistrationBatch.ranked orders them. The margins leave room for ranks
@@ -123,7 +126,10 @@ class RegistrationConfig:
     37 %, with more candidates in equilibrium among the kept quarter (419 against 384 of 512).
     Measured on 8000 seeds, top 2000 through physics, two passes: registration 16 % faster than
     with (3, 3.0), (6, 2.0), (12, 1.5), and 665 against 667 survivors after pass 1, 831 against
-    819 after pass 2."""
+    819 after pass 2. Against the single stage (8, 2.0) (the default before; benchmarks/registration.py
+    on a quiet machine, the other settings as now): pass 1 of the 2x10^4 / 5x10^3 sequence 90 s
+    against 176 s. Survivors' falls under release error: 24.2 % against 25.5 % of releases
+    (physics_check.RobustnessConfig)."""
     coarse_sample_points: int = 200
     """Coarse to fine: a candidate registers on this many of its sample points until its pose
     settles, then on all of them (0: always all)."""
@@ -143,7 +149,7 @@ class RegistrationConfig:
     lift_when_stuck: bool = True
     """The first time a candidate is stuck, lift it straight up by its penetration (plus d_c)
     and go on registering, instead of giving up (not in the paper)."""
-    keep_best_balanced: bool = False
+    keep_best_balanced: bool = True
     """TICR: a candidate that stops without converging (n_iter, stalled) and whose last pose is
     not in equilibrium (Eq. 7) or penetrates a rigid object returns the pose of lowest foot-point
     RMSE among the iterates that were in equilibrium and penetration-free, if it had one. Not in
@@ -155,11 +161,14 @@ class RegistrationConfig:
     is what lets ``balanced_patience`` stop cycling candidates early (8 % fewer
     candidate-iterations) without leaving them at an unbalanced last iterate.
 
-    Off by default, with d_c = 1 cm and the single early drop (8, 2.0): together with d_c = 3 mm
-    and the staged drops ((3, 2.5), (6, 1.6), (12, 1.25)) it raised benchmarks/registration.py's
-    TICR survival to 27.8 % and cut a pass to 90 s, but in the closed loop the demo wall then lost
-    26 of 41 released stones to falls (the 3 cm / 3 deg release error breaks their balance),
-    against 4 of 22 with these defaults."""
+    On by default with d_c = 3 mm and the staged drops: together they raise benchmarks/registration.py's
+    TICR survival from 22.6 % (d_c 1 cm, single drop (8, 2.0), last iterate) to 27.8 % and cut pass 1
+    from 176 s to 90 s (quiet machine). They were off for a while: in the closed loop the demo wall
+    lost 26 of 41 released stones to falls with them, against 4 of 22 without (one run each). Their
+    survivors are not more fragile under the loop's release error (24.7 % of releases fell with
+    this alone, 25.5 % without it, 22.1 % with all three: physics_check.RobustnessConfig); the loop
+    now plans with the robustness check (PlannerConfig.robustness), which rejects the chosen
+    placements that fall under sampled release error."""
     balanced_patience: int = 10
     """TICR: a candidate whose best balanced iterate (``keep_best_balanced``) has not improved its
     foot-point RMSE by ``balanced_progress_m`` for this many iterations has stalled (0: never)."""

@@ -30,7 +30,7 @@ from drystone.geometry.transforms import pose_error
 PLACEMENT_STATUSES = ("planned", "placed", "refined", "removed")
 """A placement's life (mirrors `drystone.twin.records.PLACEMENT_STATUSES`)."""
 
-REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach")
+REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile")
 """Why a candidate did not become a placement (mirrors `drystone.planning.planner.REJECTIONS`)."""
 
 REJECTION_STAGE: Mapping[str, str] = {
@@ -41,6 +41,7 @@ REJECTION_STAGE: Mapping[str, str] = {
     "classifier": "classification",
     "conflict": "subset",
     "no approach": "approach",
+    "fragile": "subset",
 }
 """The planner stage (`drystone.planning.planner.STAGES`) at which each rejection happens."""
 
@@ -60,6 +61,7 @@ REJECTION_COLOURS: Mapping[str, tuple[int, int, int]] = {
     "classifier": (170, 90, 220),
     "conflict": (60, 140, 230),
     "no approach": (230, 60, 150),
+    "fragile": (120, 60, 30),
 }
 """RGB of a candidate by the reason it was (not) chosen."""
 

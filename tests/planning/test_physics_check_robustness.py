@@ -1,0 +1,83 @@
+"""The robustness check: placements released under sampled execution error."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from drystone.geometry.transforms import make_transform, rotation_about_axis
+from drystone.planning.physics_check import ConvexPartsCache, RobustnessConfig, release_check, release_world
+from drystone.planning.scene import Scene
+from drystone.sim.execution import ExecutionErrorConfig
+from drystone.stones.digitize import stone_from_mesh
+
+
+@pytest.fixture(scope="module")
+def setting():
+    mesh = trimesh.creation.box(extents=[0.6, 0.5, 0.3])
+    box = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="box").stone
+    ground = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    parts = ConvexPartsCache()
+    config = RobustnessConfig(releases=4)
+    return dict(box=box, ground=ground, parts=parts, config=config,
+                world=release_world(ground, parts, config=config))
+
+
+def _on_its_edge(x_m: float) -> np.ndarray:
+    """The 0.6 x 0.3 box turned about its 0.5 m axis until the diagonal of its 0.6 x 0.3 face is
+    vertical: balanced on one edge, the centroid 0.335 m straight above it."""
+    theta = -np.arctan(2.0)  # tan(theta) = -0.3 / 0.15: the corner (-0.3, -0.15) comes straight below
+    return make_transform(rotation_about_axis(np.array([0.0, 1.0, 0.0]), theta), [x_m, 0.0, np.hypot(0.3, 0.15) + 1e-3])
+
+
+def test_a_box_flat_on_the_ground_passes_every_release(setting):
+    flat = make_transform(np.eye(3), [2.0, 0.0, 0.15])
+    failures = release_check(setting["world"], setting["ground"], [setting["box"]], np.zeros(1, dtype=np.int64), flat[None],
+                             setting["parts"], rng=np.random.default_rng(0), config=setting["config"])
+    assert failures.tolist() == [0]
+
+
+def test_a_box_balanced_on_an_edge_falls_under_release_error(setting):
+    """Exactly released it is in (unstable) equilibrium; a few degrees off, it topples onto a face."""
+    failures = release_check(setting["world"], setting["ground"], [setting["box"]], np.zeros(1, dtype=np.int64),
+                             _on_its_edge(2.0)[None], setting["parts"], rng=np.random.default_rng(0), config=setting["config"])
+    assert failures.tolist() == [4]
+
+
+def test_a_box_perched_on_the_corner_of_another_falls_and_one_resting_on_it_does_not(setting):
+    """A box half overhanging the edge of a placed box, its centroid above that edge, tips off
+    under release error; the same box resting squarely on the placed box stays."""
+    box = setting["box"]
+    below = make_transform(np.eye(3), [2.0, 0.0, 0.15])
+    scene = setting["ground"].with_stone(box, below)
+    world = release_world(scene, setting["parts"], config=setting["config"])
+    poses = np.array([make_transform(np.eye(3), [2.3, 0.0, 0.45 + 1e-3]),  # centroid over the edge at x = 2.3
+                      make_transform(np.eye(3), [2.0, 0.0, 0.45 + 1e-3])])
+    failures = release_check(world, scene, [box], np.zeros(2, dtype=np.int64), poses, setting["parts"],
+                             rng=np.random.default_rng(1), config=setting["config"])
+    assert failures[0] >= 3 and failures[1] == 0
+
+
+def test_releases_back_off_clear_of_the_scene(setting):
+    """A release error that would sink the stone into the ground is backed off upward first: the
+    box flat on the ground, with a large downward error, still passes."""
+    config = RobustnessConfig(releases=3, execution=ExecutionErrorConfig(position_sigma_m=0.0, vertical_sigma_m=0.05,
+                                                                         rotation_sigma_deg=0.0))
+    world = release_world(setting["ground"], setting["parts"], config=config)
+    sunk = make_transform(np.eye(3), [2.0, 0.0, 0.10])  # 5 cm in the ground as planned
+    failures = release_check(world, setting["ground"], [setting["box"]], np.zeros(1, dtype=np.int64), sunk[None],
+                             setting["parts"], rng=np.random.default_rng(2), config=config)
+    assert failures.tolist() == [0]
+
+
+def test_no_releases_means_no_check_and_bad_settings_are_refused(setting):
+    none = release_check(setting["world"], setting["ground"], [setting["box"]], np.zeros(1, dtype=np.int64),
+                         _on_its_edge(2.0)[None], setting["parts"], rng=np.random.default_rng(0),
+                         config=RobustnessConfig(releases=0))
+    assert none.tolist() == [0]
+    with pytest.raises(ValueError, match="releases"):
+        RobustnessConfig(releases=-1)
+    with pytest.raises(ValueError, match="fail_distance_m"):
+        RobustnessConfig(fail_distance_m=0.0)
+    with pytest.raises(ValueError, match="T_world_stone"):
+        release_check(setting["world"], setting["ground"], [setting["box"]], np.zeros(1, dtype=np.int64), np.eye(4),
+                      setting["parts"], rng=np.random.default_rng(0))
