@@ -6,7 +6,9 @@ without it.
 1. Accuracy, precision and recall on the held-out walls of a dataset made by
    `drystone.planning.training.generate_dataset` (their stones were never seen in training; the
    walls are the model's ``test_walls``). Paper: 87 % accuracy on its hand-labelled test set of
-   unseen stones. The "always placeable" baseline is printed beside it.
+   unseen stones. The class balance and the "always the majority class" baseline are printed
+   beside it, and for each labelling rule how many test candidates fail it and how many of those
+   the classifier calls not placeable.
 2. Milliseconds per candidate on one CPU thread: the three SDF channels and the network.
    Goal: a few ms (a 1.4M-parameter 3D U-Net took about 35 ms here).
 3. Side by side: the same small wall (5 m, first course laid, a fresh inventory of generated
@@ -43,11 +45,13 @@ def accuracy(args) -> None:
     unseen = not trained_stones & set(test.stone_ids)
     probabilities = classifier.predict(test.features)
     evaluation = evaluate_predictions(test.labels, probabilities)
-    baseline = evaluate_predictions(test.labels, np.ones(len(test)))
+    placeable = float(test.labels.mean())
     print(f"1. held-out walls {walls}: stones unseen in training: {unseen}; trained on "
-          f"{classifier.metadata.get('train_candidates', '?')} candidates")
+          f"{classifier.metadata.get('train_candidates', '?')} candidates (validation walls "
+          f"{classifier.metadata.get('validation_walls', '-')}, best epoch {classifier.metadata.get('best_epoch', '-')})")
     print(f"   classifier:        {evaluation.summary()}  (paper: 87 % accuracy)")
-    print(f"   always placeable:  accuracy {100 * baseline.accuracy:.1f} %")
+    print(f"   always majority:   accuracy {100 * max(placeable, 1 - placeable):.1f} % (placeable {100 * placeable:.1f} % "
+          f"of {len(test)})")
     from drystone.planning.labels import RULES
 
     for r, rule in enumerate(RULES):

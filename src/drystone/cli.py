@@ -238,7 +238,8 @@ def cmd_classifier(args: argparse.Namespace) -> int:
         return 0
     if args.classifier == "train":
         train, test = training.train_from_directory(args.dir, args.out, labels_csv=args.labels,
-                                                    config=training.TrainingConfig(epochs=args.epochs))
+                                                    config=training.TrainingConfig(**({} if args.epochs is None else
+                                                                                     {"epochs": args.epochs})))
         console.print(f"train: {train.summary()}\ntest (held-out walls): {test.summary()}")
         return 0
     console.print(training.evaluate_from_directory(args.dir, model=args.model, labels_csv=args.labels).summary())
@@ -704,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("dir")
     train.add_argument("--out", required=True, help="the model file to write")
     train.add_argument("--labels", help="CSV of candidate_id,0|1: your own labels")
-    train.add_argument("--epochs", type=int, default=16)
+    train.add_argument("--epochs", type=int, default=None, help="passes over the training set (default: TrainingConfig's)")
     evaluate = classifier.add_parser("evaluate", help="accuracy, precision and recall of a model")
     evaluate.add_argument("dir")
     evaluate.add_argument("--model", help="model file (default: the shipped one)")

@@ -1,5 +1,7 @@
 """Labels by masonry rules and look-ahead; the dataset files; training and evaluation."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
@@ -141,9 +143,46 @@ def test_look_ahead_rejects_a_candidate_that_blocks_all_placements_around_it(wal
     assert labels.placeable.all() and len(world.settled) == 2  # each pair released together once
 
 
+class FlakyWorld:
+    """A physics world whose first ``failures`` settles move (past the thresholds), the rest rest."""
+
+    def __init__(self, failures: int) -> None:
+        self.failures, self.settled = failures, []
+        self.config = FakePhysicsWorld().config
+
+    def settle(self, bodies):
+        result = FakePhysicsWorld().settle(bodies)
+        self.settled.append(bodies)
+        if len(self.settled) <= self.failures:
+            return replace(result, translations_m=np.full(len(bodies), 1.0))
+        return result
+
+
+def test_look_ahead_fails_only_when_the_failure_repeats_at_a_perturbed_pose(wall, stones):
+    inventory = [stones["slab"], stones["long"]]
+    apart = np.stack([make_transform(t=[1.0, 0.4, 0.15]), make_transform(t=[1.95, 0.4, 0.15])])
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    parts = lambda stone: (stone.low_vertices,)  # noqa: E731
+
+    def label(world, trials):
+        return label_candidates(wall, scene, inventory, np.array([0, 1]), apart, world=world, parts=parts,
+                                config=LabelConfig(lookahead_trials=trials, lookahead_pairs=1), rng=np.random.default_rng(3))
+    # The pair moves on its first release only: one trial calls both candidates unplaceable, two do not.
+    assert label(FlakyWorld(2), 1).reasons(0) == ["look-ahead"]
+    twice = FlakyWorld(2)
+    labels = label(twice, 2)
+    assert labels.placeable.all() and len(twice.settled) == 4
+    moved = [bodies[0].T_world_body for bodies in twice.settled[2:]]
+    assert not np.allclose(moved[0], apart[0]) and np.allclose(moved[0][:3, 3], apart[0][:3, 3], atol=0.02)
+    # A pair that moves every time fails both trials.
+    assert label(FlakyWorld(10), 2).reasons(1) == ["look-ahead"]
+
+
 def test_label_config_is_checked():
     with pytest.raises(InputError, match="face_tolerance_m"):
         LabelConfig(face_tolerance_m=0.4, min_gap_m=0.3)
+    with pytest.raises(InputError, match="lookahead_trials"):
+        LabelConfig(lookahead_trials=0)
 
 
 # --- dataset files, user labels -------------------------------------------------------------------------
@@ -236,5 +275,7 @@ def test_training_learns_a_separable_rule():
                                            progress=lambda *a: history.append(a))
     assert len(records) == 8 and len(history) == 8 and records[-1]["loss"] < records[0]["loss"]
     assert training.evaluate_classifier(classifier, test).accuracy >= 0.9
+    # Early stopping keeps the epoch of the best validation accuracy.
+    assert classifier.metadata["best_epoch"] == 1 + int(np.argmax([r["accuracy"] for r in records]))
     with pytest.raises(InputError, match="both labels"):
         train_classifier(train.subset(train.labels == 1), features=FeatureConfig(grid_points=16))

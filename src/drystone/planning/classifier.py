@@ -21,6 +21,21 @@ the U-Net's contracting path, shrunk: 3x3x3 convolutions with batch norm and ReL
 times (32^3 -> 2^3), then two fully connected layers; about 0.1M parameters at width 8, a few
 milliseconds per candidate on one core (benchmarks/classifier.py). Its first output is the
 placeability logit; the others predict which labelling rule failed (auxiliary training targets).
+Measured (benchmarks/classifier.py, one loaded thread): features 17 ms + network 2.6 ms per
+candidate.
+
+The shipped model (trained on 10 generated walls, 1,605 candidates, labels of
+`drystone.planning.labels`; early stopping on 1 more wall) reaches 68.5 % accuracy on 3 held-out
+walls of unseen stones (466 candidates, 53.0 % placeable, so "always the majority class" scores
+53.0 %), precision 69.1 %, recall 73.3 %: short of the paper's 87 %, so the planner does not use
+it by default. What holds it back (networks trained on one rule's verdict alone, same walls):
+the room-for-adjacent-stones rule is learnt (auxiliary output 95-97 % right on the test walls,
+always passing 82-84 %); the top-slope rule only in part (84.5 % against 79.6 % for the majority
+class): its 5 deg limit sits at the mode of the candidates' top slopes (a fifth of them within
+3 deg of it), fine for the ~9 cm grid, and trained together with the other rules its output
+stays at chance; the running-joint rule is not learnt (82 % against 87 % for always passing):
+the joints of the course below are gaps of 2-25 cm in the M_r channel. The look-ahead is half
+noise (labels.py) and not learnt.
 
 :func:`load_classifier` returns the callable `drystone.planning.planner.plan` takes; without a
 path it loads the model shipped in ``drystone/planning/models/``.
@@ -122,29 +137,29 @@ def lattice_values(field: DistanceField, axes: Sequence[np.ndarray]) -> np.ndarr
     """`field_values` at every node of an axis-aligned lattice (the field's frame): axes are the
     (n_x,), (n_y,), (n_z,) node coordinates; returns (n_x, n_y, n_z) metres.
 
-    Trilinear interpolation on such a lattice is separable: one (n, block) weight matrix per axis,
-    applied in turn to the block of the field's nodes the lattice covers (a few BLAS products
-    instead of 8 gathers per point).
+    Trilinear interpolation on such a lattice is separable: a linear interpolation along x
+    between the two field slices around each lattice coordinate, then along y, then along z, on
+    the block of the field's nodes the lattice covers. Dense per-axis weight matrices applied by
+    tensordot give the same values (to 1e-15 m) but cost 32 ms per 32^3 channel of a 5 cm field
+    against 6.5 ms here (both measured on a loaded 2-core machine): they were most of the
+    features' cost.
     """
-    weights, blocks, excess = [], [], []
-    for axis, (coordinates, start, count) in enumerate(zip(axes, field.origin, field.shape)):
+    block, lerps, excess = [], [], []
+    for coordinates, start, count in zip(axes, field.origin, field.shape):
         coordinates = np.asarray(coordinates, dtype=float)
         clamped = np.clip(coordinates, start, start + field.spacing_m * (count - 1))
         excess.append(coordinates - clamped)
         u = (clamped - start) / field.spacing_m
         i0 = np.minimum(np.floor(u).astype(np.int64), count - 2)
-        t = u - i0
-        low, high = int(i0.min()), int(i0.max()) + 2
-        w = np.zeros((len(coordinates), high - low))
-        rows = np.arange(len(coordinates))
-        w[rows, i0 - low] = 1.0 - t
-        w[rows, i0 - low + 1] += t
-        weights.append(w)
-        blocks.append(slice(low, high))
-    block = field.values[tuple(blocks)].astype(float)
-    out = np.tensordot(weights[0], block, axes=(1, 0))  # (n_x, b_y, b_z)
-    out = np.tensordot(weights[1], out, axes=(1, 1)).transpose(1, 0, 2)  # (n_x, n_y, b_z)
-    out = out @ weights[2].T  # (n_x, n_y, n_z)
+        low = int(i0.min())
+        block.append(slice(low, int(i0.max()) + 2))
+        lerps.append((i0 - low, u - i0))
+    out = field.values[tuple(block)].astype(float)
+    for axis, (i0, t) in enumerate(lerps):
+        shape = [1, 1, 1]
+        shape[axis] = len(t)
+        t = t.reshape(shape)
+        out = np.take(out, i0, axis=axis) * (1.0 - t) + np.take(out, i0 + 1, axis=axis) * t
     e_x, e_y, e_z = excess
     return out + np.sqrt(e_x[:, None, None] ** 2 + e_y[None, :, None] ** 2 + e_z[None, None, :] ** 2)
 
@@ -195,8 +210,15 @@ def canonical_orientation(features: np.ndarray) -> np.ndarray:
 
     The labels do not change under these (a mason's rules are the same on either face and either
     way along the wall), so the network need not learn each case. Which way the wall runs and
-    which face is nearer come from the M_b channel itself: its differences across the box centre,
-    half a box apart, along x and y. (K, 3, n, n, n) in, a new array of the same shape out.
+    which face is nearer come from the M_b channel itself, on the horizontal slice through the box
+    centre: the slice's boundary nodes (M_b's distance under a node spacing) mostly lie on the
+    faces, so the wall runs across the direction most of their normals take; outside M_b
+    (distance > 0) lies beyond the faces, so the nearer face is on the half of the slice with more
+    outside nodes. Only on ties do the distance's differences across the box centre, half a box
+    apart, decide: inside M_b they are dominated by its top and bottom near the ground, and used
+    alone they turned 254 of 631 candidates of straight walls along x (4 generated walls) the
+    wrong way (the boundary normals: 40, and 18 ties).
+    (K, 3, n, n, n) in, a new array of the same shape out.
     """
     features = np.asarray(features)
     if features.ndim != 5 or features.shape[1] != 3:
@@ -204,13 +226,24 @@ def canonical_orientation(features: np.ndarray) -> np.ndarray:
     n = features.shape[-1]
     c, a, b = n // 2, n // 4, n - 1 - n // 4
     wall = features[:, 1].astype(np.float32)
+    middle = wall[:, :, :, n // 2 - 1:n // 2 + 1].mean(axis=3)  # (K, n_x, n_y) slice at the centre height
+    outside = (middle > 0).astype(np.float32)
+    # Boundary nodes of the slice (|distance| under a node spacing): their normals are mostly the faces'.
+    d_x, d_y = np.gradient(middle, axis=1), np.gradient(middle, axis=2)
+    spacing = np.median(np.maximum(np.abs(d_x), np.abs(d_y)).reshape(len(wall), -1), axis=1)
+    boundary = np.abs(middle) < spacing[:, None, None]
+    across_x = (boundary & (np.abs(d_x) > np.abs(d_y))).sum(axis=(1, 2))  # face normals along x: the wall runs along y
+    across_y = (boundary & (np.abs(d_y) > np.abs(d_x))).sum(axis=(1, 2))
     g_x = wall[:, b, c, c] - wall[:, a, c, c]
     g_y = wall[:, c, b, c] - wall[:, c, a, c]
+    along_y = np.where(across_x != across_y, across_x > across_y, np.abs(g_x) > np.abs(g_y))
     out = np.array(features, copy=True)
-    along_y = np.abs(g_x) > np.abs(g_y)  # the distance changes fastest across the wall
     out[along_y] = out[along_y].transpose(0, 1, 3, 2, 4)
+    outside = np.where(along_y[:, None, None], outside.transpose(0, 2, 1), outside)
     g_y = np.where(along_y, g_x, g_y)  # after the transpose the across axis is y
-    toward_minus = g_y < 0  # the distance to M_b falls toward -y: the nearer face is there
+    half = n // 2
+    minus, plus = outside[:, :, :half].sum(axis=(1, 2)), outside[:, :, n - half:].sum(axis=(1, 2))
+    toward_minus = np.where(minus != plus, minus > plus, g_y < 0)  # the nearer face is where more lies outside
     out[toward_minus] = out[toward_minus][:, :, :, ::-1, :]
     return out
 

@@ -27,7 +27,14 @@ would, by four rules, each a plain geometric test on a registered and stable can
    at least one of them must stay compatible with it (no intersection, another stone: Eq. 11)
    and the pair, released together in the physics engine, must come to rest within the physics
    check's thresholds. A candidate that blocks or destabilises all of its surroundings is not
-   placeable.
+   placeable. The physics of a pair is chaotic: released again with every pose moved by 2 mm and
+   0.2 deg (far below what the registration or the 32^3 features resolve), a single look-ahead
+   disagreed with itself on 11.2 % of the candidates while failing only 8.2 % of them (14
+   generated walls, 2,281 candidates; `DatasetConfig.repeat_labels`): of its failures 68 %
+   failed again, of its passes 9.4 % failed the second time. Rules 1-3 agreed with themselves on
+   99.1-99.8 %. A look-ahead failure therefore counts only when it repeats
+   (``lookahead_trials``): the candidate fails rule 4 only if it fails again at such perturbed
+   poses (5.6 % of those candidates).
 
 A candidate is placeable when it passes all four. The rules' numbers are masons' rules of thumb
 at the scale of the paper's walls (stones 0.3-1.2 m, walls 1.5-1.9 m thick), not values from the
@@ -76,6 +83,12 @@ class LabelConfig:
     lookahead_pairs: int = 3
     """Rule 4: compatible neighbours simulated together with the candidate, nearest first, until
     one pair rests."""
+    lookahead_trials: int = 2
+    """Rule 4: look-aheads a candidate must fail, each at freshly perturbed poses but the first, to
+    fail the rule (module docstring: one run disagreed with itself on 11.2 % of candidates)."""
+    lookahead_perturbation: tuple[float, float] = (0.002, 0.2)
+    """Rule 4: standard deviation of the repeated trials' pose perturbation: metres per axis,
+    degrees per axis (of every candidate's pose, about its origin)."""
 
     def __post_init__(self) -> None:
         for name in ("max_outward_slope_deg", "hearting_band_m", "min_gap_m", "face_tolerance_m", "min_lap_m",
@@ -89,6 +102,11 @@ class LabelConfig:
             raise InputError(f"face_tolerance_m ({self.face_tolerance_m}) must be below min_gap_m ({self.min_gap_m})")
         if self.lookahead_pairs < 1:
             raise InputError(f"lookahead_pairs must be >= 1, got {self.lookahead_pairs}")
+        if self.lookahead_trials < 1:
+            raise InputError(f"lookahead_trials must be >= 1, got {self.lookahead_trials}")
+        sigma_m, sigma_deg = self.lookahead_perturbation
+        if not (np.isfinite(sigma_m) and np.isfinite(sigma_deg) and sigma_m >= 0 and sigma_deg >= 0):
+            raise InputError(f"lookahead_perturbation must be two values >= 0, got {self.lookahead_perturbation}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -231,6 +249,7 @@ def label_candidates(
     parts=None,
     conflicts: np.ndarray | None = None,
     config: LabelConfig = LabelConfig(),
+    rng: np.random.Generator | None = None,
 ) -> Labels:
     """Label registered, stable candidates by the four rules (module docstring).
 
@@ -238,7 +257,9 @@ def label_candidates(
     planning iteration (rule 4 looks at the others). world: the iteration's physics world
     (`drystone.planning.physics_check.physics_world`) and parts its `ConvexPartsCache`; without
     them rule 4 is not run (it passes). conflicts: (E, 2) incompatible pairs
-    (`drystone.planning.subset.candidate_conflicts`), computed here when None.
+    (`drystone.planning.subset.candidate_conflicts`), computed here when None. rng: draws rule
+    4's repeated trials' perturbations (None: a generator seeded with 0, so the same candidates
+    get the same labels).
     """
     stone_index = np.asarray(stone_index, dtype=np.int64)
     T_world_stone = np.asarray(T_world_stone, dtype=float)
@@ -267,19 +288,41 @@ def label_candidates(
         failed[k, 2] = bool(lap[k] < config.min_lap_m)
     neighbours = np.zeros(count, dtype=np.int64)
     if world is not None and count > 1:
-        failed[:, 3], neighbours = _look_ahead(stones, stone_index, T_world_stone, world, parts, conflicts, config)
+        from drystone.planning.subset import candidate_conflicts
+
+        if conflicts is None:
+            conflicts = candidate_conflicts(stones, stone_index, T_world_stone)
+        rng = np.random.default_rng(0) if rng is None else rng
+        failed[:, 3], neighbours = _look_ahead(stones, stone_index, T_world_stone, world, parts, conflicts, config,
+                                               np.arange(count))
+        for _ in range(config.lookahead_trials - 1):
+            # Every pose moved a little (all drawn, so the draws do not depend on the verdicts); only the
+            # candidates that failed every trial so far are simulated again.
+            moved = perturbed_poses(T_world_stone, rng, *config.lookahead_perturbation)
+            again = np.flatnonzero(failed[:, 3])
+            if len(again):
+                failed[again, 3] = _look_ahead(stones, stone_index, moved, world, parts, conflicts, config, again)[0][again]
     return Labels(placeable=~failed.any(axis=1), failed=failed, outward_slope_deg=slope, gaps_m=gaps, lap_m=lap,
                   neighbours=neighbours)
 
 
-def _look_ahead(stones, stone_index, T_world_stone, world, parts, conflicts, config) -> tuple[np.ndarray, np.ndarray]:
-    """Rule 4 for every candidate: (K,) failed, (K,) number of neighbours."""
-    from drystone.planning.subset import candidate_conflicts
+def perturbed_poses(T_world_stone: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:
+    """(K, 4, 4) poses moved by small random rigid motions: a rotation about each stone's origin
+    (rotation vector normal with ``sigma_deg`` per axis), then a translation (``sigma_m`` per axis)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(T_world_stone, dtype=float, copy=True)
+    rotation = Rotation.from_rotvec(np.radians(rng.normal(0.0, sigma_deg, (len(out), 3)))).as_matrix()
+    out[:, :3, :3] = rotation @ out[:, :3, :3]
+    out[:, :3, 3] += rng.normal(0.0, sigma_m, (len(out), 3))
+    return out
+
+
+def _look_ahead(stones, stone_index, T_world_stone, world, parts, conflicts, config, which) -> tuple[np.ndarray, np.ndarray]:
+    """Rule 4 for the candidates ``which`` (indices): (K,) failed (False elsewhere), (K,) number of neighbours."""
     from drystone.sim.physics import RigidBody
 
     count = len(stone_index)
-    if conflicts is None:
-        conflicts = candidate_conflicts(stones, stone_index, T_world_stone)
     conflict = np.zeros((count, count), dtype=bool)
     if len(conflicts):
         conflict[conflicts[:, 0], conflicts[:, 1]] = True
@@ -297,7 +340,7 @@ def _look_ahead(stones, stone_index, T_world_stone, world, parts, conflicts, con
 
     failed = np.zeros(count, dtype=bool)
     limit_m, limit_deg = world.config.survive_translation_m, world.config.survive_rotation_deg
-    for k in range(count):
+    for k in which:
         around = np.flatnonzero(near[k])
         if len(around) == 0:
             continue
@@ -322,6 +365,7 @@ __all__ = [
     "gaps_ok",
     "joint_lap_m",
     "label_candidates",
+    "perturbed_poses",
     "top_outward_slope_deg",
     "wall_frame",
 ]

@@ -18,12 +18,18 @@ Labels may be replaced by a user's own (`read_labels_csv`: candidate id, 0/1).
 Training (:func:`train_classifier`): binary cross-entropy with AdamW, class-balanced loss weights,
 which rules failed as auxiliary targets, features in the canonical orientation
 (`drystone.planning.classifier.canonical_orientation`) and mirrored along the wall at random
-(the labels do not change under either).
+(the labels do not change under either; a mirror across the wall's centre surface is not needed
+on top: the canonical orientation already puts the nearer face at +y, which such a mirror would
+undo). With a validation set (`train_from_directory`: the last tenth of the training walls,
+never the test walls) the weights of the epoch with the best validation accuracy are kept, and
+the decision threshold that maximises it is folded into the output's bias (0.5 stays the
+threshold, the planner's ``min_probability``).
 Evaluation (:func:`evaluate_classifier`): accuracy, precision, recall on the placeable class.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import os
@@ -43,7 +49,7 @@ from drystone.planning.classifier import (
     candidate_features,
     canonical_orientation,
 )
-from drystone.planning.labels import RULES, LabelConfig, label_candidates
+from drystone.planning.labels import RULES, LabelConfig, label_candidates, perturbed_poses
 
 DATASET_VERSION = 1
 """The ``version`` entry of every wall file."""
@@ -51,8 +57,10 @@ DATASET_VERSION = 1
 
 @dataclass(frozen=True, kw_only=True)
 class DatasetConfig:
-    """What walls the dataset is made from. Small walls and inventories keep one wall to about a
-    minute on one core (a 15 m wall with 40 stones takes about 3 min per planner iteration)."""
+    """What walls the dataset is made from. Small walls and inventories keep one wall to about
+    5-6 min on one loaded core, about 160 candidates (measured: 14 walls, 2,281 candidates, two
+    processes on a shared 2-core machine, with ``repeat_labels``; the convex decomposition of each
+    wall's 16 new stones is a large part of it)."""
 
     walls: int = 40
     """Generated walls (jobs)."""
@@ -84,6 +92,12 @@ class DatasetConfig:
     """Placements added between rounds."""
     seed: int = 0
     """Master seed: wall j uses the generator seeded with (seed, j)."""
+    repeat_labels: bool = False
+    """Label every candidate a second time at a pose perturbed by ``repeat_perturbation``
+    (``failed_repeat`` in the wall file): how repeatable each rule is, the look-ahead's physics
+    above all. Doubles the look-ahead's cost."""
+    repeat_perturbation: tuple[float, float] = (0.002, 0.2)
+    """Standard deviation of the repeat's pose perturbation: metres per axis, degrees per axis."""
 
     def __post_init__(self) -> None:
         if self.walls < 1 or self.iterations < 1 or self.seeds < 1 or self.top < 1 or self.passes not in (1, 2):
@@ -173,6 +187,8 @@ def generate_wall(index: int, *, config: DatasetConfig = DatasetConfig(), featur
 
     parts = parts if parts is not None else ConvexPartsCache()
     rng = np.random.default_rng([config.seed, index])
+    label_rng = np.random.default_rng([config.seed, index, 1])  # rule 4's repeated trials
+    repeat_rng = np.random.default_rng([config.seed, index, 2])  # its own: the walls do not depend on repeat_labels
     length = rng.uniform(*config.length_range_m)
     rake = rng.uniform(*config.rake_range_deg)
     wall = wall_from_design(WallDesign(name=f"generated-{index}", path_xy_m=((0.0, 0.0), (length, 0.0)),
@@ -186,7 +202,8 @@ def generate_wall(index: int, *, config: DatasetConfig = DatasetConfig(), featur
     scene, _ = lay_course(wall, Scene.flat_ground((-2.0, -3.0), (length + 2.0, 3.0)), stones[: config.course_stones],
                           gap_m=rng.uniform(*config.course_gap_range_m))
     inventory = list(stones[config.course_stones:])
-    out: dict[str, list] = {"features": [], "labels": [], "candidate_ids": [], "stone_ids": [], "failed": []}
+    out: dict[str, list] = {"features": [], "labels": [], "candidate_ids": [], "stone_ids": [], "failed": [],
+                            "outward_slope_deg": [], "gaps_m": [], "lap_m": [], "neighbours": [], "failed_repeat": []}
     for iteration in range(config.iterations):
         if not inventory:
             break
@@ -208,8 +225,17 @@ def generate_wall(index: int, *, config: DatasetConfig = DatasetConfig(), featur
         stone_index, poses = checked.stone_index[keep], checked.T_world_stone[keep]
         conflicts = candidate_conflicts(inventory, stone_index, poses)
         labelled = label_candidates(wall, scene, inventory, stone_index, poses, world=world, parts=parts,
-                                    conflicts=conflicts, config=labels)
+                                    conflicts=conflicts, config=labels, rng=label_rng)
+        if config.repeat_labels:
+            repeat = label_candidates(wall, scene, inventory, stone_index,
+                                      perturbed_poses(poses, repeat_rng, *config.repeat_perturbation), world=world, parts=parts,
+                                      conflicts=conflicts, config=labels)
+            out["failed_repeat"].append(repeat.failed)
         world.close()
+        out["outward_slope_deg"].append(labelled.outward_slope_deg)
+        out["gaps_m"].append(labelled.gaps_m)
+        out["lap_m"].append(labelled.lap_m)
+        out["neighbours"].append(labelled.neighbours)
         out["features"].append(candidate_features(inventory, stone_index, poses, space, config=features).astype(np.float16))
         out["labels"].append(labelled.placeable.astype(np.int8))
         out["candidate_ids"] += [f"w{index:04d}-i{iteration}-c{k:04d}" for k in range(len(keep))]
@@ -237,6 +263,13 @@ def generate_wall(index: int, *, config: DatasetConfig = DatasetConfig(), featur
         "stone_ids": np.array(out["stone_ids"], dtype=str),
         "failed": np.concatenate(out["failed"]) if out["failed"] else np.zeros((0, len(RULES)), bool),
         "group": np.array(index),
+        # The rules' measurements (labels.Labels), for analysis; read_dataset does not need them.
+        "outward_slope_deg": np.concatenate(out["outward_slope_deg"]) if out["outward_slope_deg"] else np.zeros(0),
+        "gaps_m": np.concatenate(out["gaps_m"]) if out["gaps_m"] else np.zeros((0, 2)),
+        "lap_m": np.concatenate(out["lap_m"]) if out["lap_m"] else np.zeros(0),
+        "neighbours": np.concatenate(out["neighbours"]) if out["neighbours"] else np.zeros(0, np.int64),
+        **({"failed_repeat": np.concatenate(out["failed_repeat"]) if out["failed_repeat"] else np.zeros((0, len(RULES)), bool)}
+           if config.repeat_labels else {}),
     }
 
 
@@ -337,17 +370,20 @@ class TrainingConfig:
 
     width: int = 8
     """Channels of the network's first level (classifier.build_network)."""
-    epochs: int = 16
-    """Passes over the training set (validation accuracy on held-out training walls stopped
-    rising after about 10-15 on a 1,100-candidate dataset)."""
+    epochs: int = 24
+    """Passes over the training set; the best epoch on the validation walls is kept. Chosen by
+    validation accuracy (1 wall, 210 candidates; 1,605 training candidates): 24 epochs at
+    learning rate 1e-3 and rule weight 1: 72.4 % (best at the last epoch); 20 at 2e-3 and rule
+    weight 2: 67.1 %. Both gave 68.5 % on the test walls."""
     batch_size: int = 32
     """Samples per step."""
-    learning_rate: float = 2e-3
-    """Adam step size, decayed by a cosine schedule to zero."""
+    learning_rate: float = 1e-3
+    """Adam step size (one-cycle schedule); see ``epochs`` for the figures that chose it."""
     weight_decay: float = 1e-4
     """Adam L2 penalty."""
-    rule_weight: float = 2.0
-    """Weight of the auxiliary loss on which labelling rules failed (a user's labels have none: 0)."""
+    rule_weight: float = 1.0
+    """Weight of the auxiliary loss on which labelling rules failed (a user's labels have none: 0);
+    see ``epochs``."""
     augment: bool = True
     """Random mirrors along the wall (label-preserving; after classifier.canonical_orientation)."""
     threads: int = 1
@@ -443,6 +479,7 @@ def train_classifier(
     steps = config.epochs * -(-len(train) // config.batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=steps)
     history = []
+    best = None  # (validation accuracy, epoch, weights)
     classifier = SDFClassifier(network, features=features, width=config.width)
     try:
         for epoch in range(config.epochs):
@@ -469,13 +506,31 @@ def train_classifier(
             if evaluation is not None:
                 record.update(accuracy=evaluation.accuracy, precision=evaluation.precision, recall=evaluation.recall)
             history.append(record)
+            if evaluation is not None and (best is None or evaluation.accuracy > best[0]):
+                best = (evaluation.accuracy, epoch + 1, copy.deepcopy(network.state_dict()))
             if progress is not None:
                 progress(epoch + 1, config.epochs, record["loss"], evaluation)
+        threshold = 0.5
+        if best is not None:
+            # Early stopping: the weights of the epoch with the best validation accuracy; then the
+            # decision threshold that maximises it, folded into the placeability output's bias so that
+            # 0.5 stays the threshold (the planner's min_probability).
+            network.load_state_dict(best[2])
+            network.eval()
+            probabilities = classifier.predict(validation.features)
+            grid = np.round(np.arange(0.2, 0.81, 0.025), 3)
+            scores = [evaluate_predictions(validation.labels, probabilities, threshold=t).accuracy for t in grid]
+            threshold = float(grid[int(np.argmax(np.asarray(scores) + 1e-9 * -np.abs(grid - 0.5)))])
+            with torch.no_grad():
+                network[-1].bias[0] -= float(np.log(threshold / (1.0 - threshold)))
     finally:
         torch.set_num_threads(previous_threads)
     network.eval()
     classifier.metadata = {"training": asdict(config), "train_candidates": len(train),
                            "train_placeable_fraction": positive}
+    if best is not None:
+        classifier.metadata.update(best_epoch=best[1], validation_accuracy=best[0], validation_candidates=len(validation),
+                                   threshold_folded=threshold)
     return classifier, history
 
 
@@ -499,25 +554,34 @@ def train_from_directory(
     *,
     labels_csv: str | os.PathLike | None = None,
     test_fraction: float = 0.2,
+    validation_fraction: float = 0.1,
     config: TrainingConfig = TrainingConfig(),
     progress: Callable[[int, int, float, Evaluation | None], None] | None = None,
 ) -> tuple[Evaluation, Evaluation]:
     """``drystone classifier train``: train on the dataset's walls but the held-out ones
-    (`held_out_walls`), with a user's labels if given, save the model to ``output``. Returns the
-    (train, test) evaluations; the test walls and figures are stored in the model's metadata."""
+    (`held_out_walls`), with a user's labels if given, save the model to ``output``. The last
+    ``validation_fraction`` of the training walls (at least one; 0: none) are kept out of training
+    for early stopping and the decision threshold (`train_classifier`); the test walls are never
+    looked at before the final evaluation. Returns the (train, test) evaluations; the test walls
+    and figures are stored in the model's metadata."""
     dataset = read_dataset(directory)
     if labels_csv is not None:
         dataset = dataset.with_labels(read_labels_csv(labels_csv))
         config = replace(config, rule_weight=0.0)  # the rules' verdicts do not explain a user's labels
     test_walls = held_out_walls(dataset, fraction=test_fraction)
     train, test = dataset.split(test_walls)
+    validation_walls = np.zeros(0, dtype=np.int64)
+    if validation_fraction > 0:
+        validation_walls = held_out_walls(train, fraction=validation_fraction)
+    train, validation = train.split(validation_walls)
     n = int(train.features.shape[-1])
     features = FeatureConfig(**{**asdict(FeatureConfig()), "grid_points": n})
-    classifier, history = train_classifier(train, validation=None, config=config, features=features, progress=progress)
+    classifier, history = train_classifier(train, validation=validation if len(validation) else None, config=config,
+                                           features=features, progress=progress)
     on_train, on_test = evaluate_classifier(classifier, train), evaluate_classifier(classifier, test)
     classifier.metadata.update({
         "dataset": str(directory), "labels": "user CSV" if labels_csv is not None else "drystone.planning.labels rules",
-        "test_walls": test_walls.tolist(), "test_candidates": len(test),
+        "validation_walls": validation_walls.tolist(), "test_walls": test_walls.tolist(), "test_candidates": len(test),
         "test_accuracy": on_test.accuracy, "test_precision": on_test.precision, "test_recall": on_test.recall,
         "history": history,
     })
