@@ -103,3 +103,14 @@ def test_a_flat_slab_lying_upside_down_is_tipped_over_onto_its_other_side():
     assert up_before @ up_after < math.cos(math.radians(60))
     assert np.allclose(plan.placement.T_world_pick, turn.T_world_intermediate)
     assert np.allclose(target @ plan.placement.T_stone_ee, plan.placement.place.T_world_ee, atol=1e-9)
+
+
+def test_a_target_a_few_centimetres_into_the_ground_still_has_a_placement(box_stone, pit_scene):
+    # the registration's and the fields' errors leave planned poses slightly sunk into their
+    # supports: the stone settles there; on the way in nothing is deeper than at the end
+    sunk = TARGET.copy()
+    sunk[2, 3] -= 0.03
+    current = make_transform(rotation_about_axis([0.0, 0.0, 1.0], 1.0), [2.0, 0.0, 0.5 * SIZE[2]])
+    plan = plan_pick_and_place(box_stone, current, sunk, [0.0, 0.0, 1.0], pit_scene, rng=np.random.default_rng(1),
+                               config=FAST, T_world_base=BASE)
+    assert plan.ok and plan.place_grasps > 0, plan.reason

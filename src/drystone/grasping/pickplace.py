@@ -40,9 +40,9 @@ three quarters of a stone set in a course is hidden.
 
 Collision at the target and along the placement motion: obstacle points of the scene (ground and
 placed stones, sampled at ``obstacle_spacing_m``) must stay outside the gripper boxes by the grasp
-margin, and out of the held stone (its signed distance field) deeper than
-``penetration_tolerance_m``; the stone is placed in contact with its neighbours, so touching them
-at the end of the motion is allowed.
+margin, and no deeper in the held stone (its signed distance field) than they lie at the target,
+by ``penetration_tolerance_m``; the stone is placed in contact with its neighbours, so touching
+them at the end of the motion is allowed.
 
 ``scene`` is anything with ``ground_vertices`` (V, 3), ``ground_faces`` (F, 3) and ``placed``
 (items with ``stone`` and ``T_world_stone``): `drystone.planning.scene.Scene` is one (grasping
@@ -105,7 +105,11 @@ class PickPlaceConfig:
     approach_steps: int = 10
     """Poses checked along the placement motion, from the target outward."""
     penetration_tolerance_m: float = 0.015
-    """Obstacle points may lie this deep in the held stone (contact at the target, sampling)."""
+    """On the way in along the approach, obstacle points may lie this much deeper in the held
+    stone than they do at the target (sampling; the target pose itself, in contact or a few
+    centimetres into its neighbours by the registration's and the fields' errors, is the planner's:
+    on the demo wall 2 of 8 planned placements penetrated the ground or a neighbour by 2.5-3.6 cm
+    and had no plan while this tolerance applied to the target too)."""
     target_sample_clearance_m: float = 0.05
     """At the target, grasp sample points are drawn only where the stone is exposed: at least
     this far from the ground and the placed stones (a jaw needs room beside the point), with
@@ -397,16 +401,23 @@ class _Planner:
         # only points near the swept segments of the EE origin and the stone centre can be hit
         ee_near = obstacles[_segment_distance(obstacles, grasp.T_world_ee[:3, 3], n_place, length) <= ee_radius]
         stone_near = obstacles[_segment_distance(obstacles, T_target[:3, 3], n_place, length) <= self.radius]
-        for s in np.linspace(0.0, length, cfg.approach_steps + 1):
+        # The target pose is the planner's: where it already touches (or, by the registration's
+        # and the fields' errors, slightly penetrates) the ground or a neighbour, the stone settles;
+        # on the way in, no point may lie deeper in it than it does at the end, by the tolerance.
+        allowed = None
+        if len(stone_near):
+            at_target, _ = self.stone.distance_field.sample((stone_near - T_target[:3, 3]) @ T_target[:3, :3])
+            allowed = np.minimum(at_target, 0.0) - cfg.penetration_tolerance_m
+        for s in np.linspace(0.0, length, cfg.approach_steps + 1)[1:]:
             offset = s * n_place
-            if s > 0 and len(ee_near):
+            if len(ee_near):
                 local = (ee_near - grasp.T_world_ee[:3, 3] - offset) @ grasp.T_world_ee[:3, :3]
                 if np.any(points_in_gripper(local, gripper, closed, margin_m=margin)):
                     return False
-            if len(stone_near):
+            if allowed is not None:
                 in_stone = (stone_near - T_target[:3, 3] - offset) @ T_target[:3, :3]
                 distance, _ = self.stone.distance_field.sample(in_stone)
-                if np.any(distance < -cfg.penetration_tolerance_m):
+                if np.any(distance < allowed):
                     return False
         return True
 
