@@ -14,7 +14,7 @@ visible ground around; the underside stays unseen. As in the construction loop, 
 gets only the merged map: `plan_segment_grasps` estimates the ground height, the centroid
 (`estimate_centroid`: the stone is not scanned yet) and the normals (PCA, pointing away from the
 centroid); ``--view-normals`` gives it each view's normals oriented toward its own sensor and the
-true ground height instead (the setting of the figures below up to issue 10's third pass). The best
+true ground height instead (the setting of the first figures below). The best
 grasp is executed by `simulate_grasp` (approach, close, lift 0.5 m, tilt 40 deg, one revolution
 at 0.18 rad/s; the lift is 0.2 m more than the stone's length, so that the tilted stone clears the
 ground). A failed grasp is retried from a fresh plan (new samples, the stone where it lies
@@ -38,7 +38,14 @@ grasp simulation's impratio 10 -> 100 (torsional creep below the friction limit)
 held still in the grasp model before planning (rocking stones counted as collisions), the ground
 hidden behind the stone filled in, grasps slid onto the centroid along the jaw width, the
 collision test reaching as far as the centring moves the jaws (a jaw went 3 cm into the ground
-on tilted grasps), the ``cannot_hold`` test and a heavier ``holding`` cost term.
+on tilted grasps), the ``cannot_hold`` test and a heavier ``holding`` cost term. (Those runs gave
+the planner each view's normals and the true ground: today's ``--view-normals``.)
+
+Third pass (loaded machine, seed 11, ``--generated 20 --real 6``): planning on the merged map as
+the loop does, 80.8 % first attempt (21/26), 100 % within 3, 74.3 % per executed grasp
+(slip_in_hold 8, dropped 1 over 35), median 5.1 s planning; with ``--view-normals`` on the same
+stones 84.6 %, 88.5 % and 69.7 % (slip_in_hold 9, dropped 1 over 33), median 5.6 s. Pick and
+place (``--pickplace 4``): 3 of 4 planned (1 with a reorientation), 3 of 4 executed grasps held.
 
 Convex parts for MuJoCo: coacd of each mesh decimated to 1,500 faces (cached under ``--cache``,
 default ~/.cache/drystone/grasping), or with ``--hulls`` each stone's hull.
