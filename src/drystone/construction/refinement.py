@@ -91,17 +91,8 @@ def segment_out_known(points: np.ndarray, *, ground: HeightField | None, known: 
 
 
 def ground_height(ground: HeightField, xy: np.ndarray) -> np.ndarray:
-    """Bilinear height of the ground at world (x, y), clamped to the grid."""
-    heights = ground.heights_m
-    u = (np.asarray(xy, dtype=float) - np.asarray(ground.origin_xy_m)) / ground.cell_m
-    nx, ny = heights.shape
-    u[:, 0] = np.clip(u[:, 0], 0.0, nx - 1.0)
-    u[:, 1] = np.clip(u[:, 1], 0.0, ny - 1.0)
-    i = np.minimum(np.floor(u[:, 0]).astype(int), nx - 2)
-    j = np.minimum(np.floor(u[:, 1]).astype(int), ny - 2)
-    a, b = u[:, 0] - i, u[:, 1] - j
-    return ((1 - a) * (1 - b) * heights[i, j] + a * (1 - b) * heights[i + 1, j] + (1 - a) * b * heights[i, j + 1]
-            + a * b * heights[i + 1, j + 1])
+    """Bilinear height of the ground at world (x, y) (N, 2), clamped to the grid (`HeightField.height_at`)."""
+    return ground.height_at(xy)
 
 
 def refine_pose(

@@ -322,22 +322,8 @@ def release_check(
         points = stones[int(stone_index[i])].low_vertices
         for k in range(releases):
             T = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
-            poses[i * releases + k], _ = back_off(points, T, up, obstacles, lambda xy: _ground_height(ground, xy),
+            poses[i * releases + k], _ = back_off(points, T, up, obstacles, ground.height_at,
                                                   config=config.execution)
     drops = check_candidates(world, stones, np.repeat(stone_index, releases), poses, parts, executor=executor)
     failed = np.array([not d.survived for d in drops], dtype=bool).reshape(count, releases)
     return failed.sum(axis=1).astype(np.int64)
-
-
-def _ground_height(ground: HeightField, xy: np.ndarray) -> np.ndarray:
-    """Bilinear height of the ground at world (x, y), clamped to the grid."""
-    heights = ground.heights_m
-    u = (np.asarray(xy, dtype=float) - np.asarray(ground.origin_xy_m)) / ground.cell_m
-    nx, ny = heights.shape
-    u[:, 0] = np.clip(u[:, 0], 0.0, nx - 1.0)
-    u[:, 1] = np.clip(u[:, 1], 0.0, ny - 1.0)
-    i = np.minimum(np.floor(u[:, 0]).astype(int), nx - 2)
-    j = np.minimum(np.floor(u[:, 1]).astype(int), ny - 2)
-    a, b = u[:, 0] - i, u[:, 1] - j
-    return ((1 - a) * (1 - b) * heights[i, j] + a * (1 - b) * heights[i + 1, j] + (1 - a) * b * heights[i, j + 1]
-            + a * b * heights[i + 1, j + 1])

@@ -133,6 +133,19 @@ class HeightField:
         object.__setattr__(self, "origin_xy_m", origin)
         object.__setattr__(self, "cell_m", float(self.cell_m))
 
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) bilinear height of the ground at world (x, y) (N, 2), clamped to the grid."""
+        heights = self.heights_m
+        u = (np.asarray(xy, dtype=float).reshape(-1, 2) - np.asarray(self.origin_xy_m)) / self.cell_m
+        nx, ny = heights.shape
+        u[:, 0] = np.clip(u[:, 0], 0.0, nx - 1.0)
+        u[:, 1] = np.clip(u[:, 1], 0.0, ny - 1.0)
+        i = np.minimum(np.floor(u[:, 0]).astype(int), nx - 2)
+        j = np.minimum(np.floor(u[:, 1]).astype(int), ny - 2)
+        a, b = u[:, 0] - i, u[:, 1] - j
+        return ((1 - a) * (1 - b) * heights[i, j] + a * (1 - b) * heights[i + 1, j] + (1 - a) * b * heights[i, j + 1]
+                + a * b * heights[i + 1, j + 1])
+
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, *, cell_m: float | None = None) -> "HeightField":
         """The top surface of a ground mesh (world frame, z up) as a height field.
