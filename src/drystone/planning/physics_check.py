@@ -263,9 +263,14 @@ class RobustnessConfig:
     """A release after which the stone turned this far has failed."""
     time_s: float = 3.0
     """Simulated seconds per release (the construction loop settles for 3 s)."""
-    rounds: int = 4
+    rounds: int = 12
     """Subset solves: after each, the newly chosen placements are checked and the fragile ones
-    excluded; the fragile ones of the last round are dropped without another solve."""
+    excluded; the fragile ones of the last round are dropped without another solve. With 4, late
+    iterations of the demo ran out of rounds at one candidate per round (14 stones, the wall's top
+    over 48 % of the design, loaded, one worker); with 12 (`drystone run`, quiet, 2 workers):
+    15 stones, none fell, its top over 68 % of the design, void ratio 0.48, smallest safety factors
+    1.64 sliding and 6.89 overturning, 6.6 min of compute; it stopped when every chosen placement
+    failed the check."""
     execution: ExecutionErrorConfig = field(
         default_factory=lambda: ExecutionErrorConfig(position_sigma_m=0.03, rotation_sigma_deg=3.0))
     """The sampled release error: the demo's (`drystone run`: 3 cm, 3 deg). A loop with another
