@@ -138,7 +138,8 @@ class PickPlaceConfig:
     tip_angle_deg: float = 100.0
     """Tip-over (when no turn about the wrist's yaw leads to a direct grasp; not in the paper): a
     grasp from above turns the stone this far about the jaws' closing axis, within the wrist's
-    pitch range, and releases it low over the ground, past its edge: it settles on its other side.
+    pitch range, and releases it low over the ground, past its edge: it settles on its edge or
+    its other side (physics decides; the plan goes on from wherever it rests).
     A flat stone stored upside down relative to its target has no grasp on the yaw turn's mid-plane
     that stays out of the ground (on the demo wall 3 of the first 5 planned placements)."""
     tip_from_above_deg: float = 30.0
@@ -613,8 +614,9 @@ class _Planner:
                         return Reorientation(leg=leg, yaw_rad=0.0, tip_rad=angle, T_world_preferred_intermediate=T_intermediate,
                                              T_world_intermediate=T_intermediate, preferred_place=place[0]), final
                     if tried >= cfg.max_reorientation_grasps:
-                        self.diagnostics += f", {tried} released, none led to a direct grasp"
-                        return None, None
+                        break
+                if tried >= cfg.max_reorientation_grasps:
+                    break
         self.diagnostics += f", {tried} released, none led to a direct grasp"
         return None, None
 
