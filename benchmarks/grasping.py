@@ -47,6 +47,27 @@ the loop does, 80.8 % first attempt (21/26), 100 % within 3, 74.3 % per executed
 stones 84.6 %, 88.5 % and 69.7 % (slip_in_hold 9, dropped 1 over 33), median 5.6 s. Pick and
 place (``--pickplace 4``): 3 of 4 planned (1 with a reorientation), 3 of 4 executed grasps held.
 
+Fourth pass (loaded machine, 2 shared cores, seed 11, ``--generated 20 --real 6 --pickplace 4``):
+the planner's hold test became the statics of two soft-finger contacts through the scan
+(`drystone.grasping.grasp.grip_utilisation`: the squeeze sliding along a tilted contact, the
+weight's share, the couple and the twist about the contact line, within elliptic limit
+surfaces) and the two-finger condition was applied to the line between the jaws' contact
+patches, not only to the closing axis. Before, the same run: 80.8 % first attempt (21/26),
+100 % within 3, 74.3 % per executed grasp (slip_in_hold 8, dropped 1 over 35), median planning
+2.4 s; after: 96.2 % (25/26), 100 %, 96.3 % (slip_in_hold 1 over 27), median 2.2-2.4 s (two
+runs). The slips removed were jaws touching a slope at a pad's lower edge (light slabs and real
+stones) and heavy stones twisting about the contact line; the line test with the former torque
+test (x2) instead of the new statics: 88.5 % (slip_in_hold 4, dropped 1, mostly on the heavy
+elongated stones). Pick and place draws its stones from the generator after the grasping trials
+and between its own plans, so its 4 stones differ between the two runs (before 3 of 4 planned,
+3 of 4 grasps held; after 1 of 4, 1 of 1; the first, the same slab, unplanned by both); on the
+same 8 stones (``--generated 0 --real 0 --pickplace 8``) before and after alike: 7 of 8 planned
+(2 with a reorientation), 8 of 9 executed grasps held. Other seeds (``--pickplace 0``), before
+-> after: seed 12 96.2 % -> 92.3 % first attempt, seed 13 88.5 % -> 92.3 %; what fails after is
+mostly no plan at all for the heaviest stones (a 2.1 m slab of 1.45 t, a 1.6 m real stone of
+1.17 t that had none before either), which the test says 60 kN jaws cannot hold, and one
+collision per seed.
+
 Convex parts for MuJoCo: coacd of each mesh decimated to 1,500 faces (cached under ``--cache``,
 default ~/.cache/drystone/grasping), or with ``--hulls`` each stone's hull.
 """

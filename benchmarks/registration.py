@@ -18,7 +18,7 @@ Then:
    many seeds (top ``--release-top``, one pass: ``drystone run``'s demo sizes) are each released
    ``--releases`` times under the demo's execution error (3 cm, 3 deg; vertical back-off, 3 s),
    and the share of releases that end 30 cm / 30 deg away (the loop's "fell" / "settled badly")
-   is printed, with what the robustness check (PlannerConfig.robustness: 10 cm / 10 deg in any of
+   is printed, with what the robustness check (PlannerConfig.robustness: 30 cm / 30 deg in any of
    the first 3 releases) would reject and the falls left in the held-out last release.
 
 Prints candidates registered per second per core, where registration stopped and why, and the
@@ -50,7 +50,13 @@ def main() -> None:
 
     from drystone.construction.inventory import digitize_generated
     from drystone.planning.courses import lay_course
-    from drystone.planning.physics_check import ConvexPartsCache, check_candidates, physics_world, register_and_check
+    from drystone.planning.physics_check import (
+        ConvexPartsCache,
+        RobustnessConfig,
+        check_candidates,
+        physics_world,
+        register_and_check,
+    )
     from drystone.planning.registration import STOP_REASONS, register_batch, search_space, stone_samples
     from drystone.planning.rim import find_rim
     from drystone.planning.scene import Scene
@@ -170,8 +176,9 @@ def _release_test(args, inventory, scene, seeds, space, world, parts, samples) -
           f"({time.perf_counter() - start:.0f} s)")
     if releases >= 2:
         shown = min(3, releases - 1)
-        fragile = ((moved[:, :shown] > 0.1) | (turned[:, :shown] > 10.0)).any(axis=1)
-        print(f"  failing (10 cm / 10 deg) any of the first {shown}: {100 * fragile.mean():.1f} % of the survivors; falls in the "
+        check = RobustnessConfig()
+        fragile = ((moved[:, :shown] > check.fail_distance_m) | (turned[:, :shown] > check.fail_rotation_deg)).any(axis=1)
+        print(f"  failing ({100 * check.fail_distance_m:.0f} cm / {check.fail_rotation_deg:.0f} deg) any of the first {shown}: {100 * fragile.mean():.1f} % of the survivors; falls in the "
               f"other releases: {100 * fell[~fragile, shown:].mean() if (~fragile).any() else 0:.1f} % of the others, "
               f"{100 * fell[fragile, shown:].mean() if fragile.any() else 0:.1f} % of those")
 

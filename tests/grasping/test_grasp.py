@@ -1,7 +1,9 @@
 """Truths of grasp sampling: boxes are held across opposite faces, never across an edge pair;
 no grasp reaches into the ground; force closure of point contacts; partial-view estimates; the
-gravity torque the jaws must resist through the scan; grasps centred on the centroid; the ground
-hidden behind a stone is not planned into."""
+gravity torque the jaws must resist through the scan; the friction two jaw contacts need to hold
+a stone (squeeze along a tilted contact, weight, twist); jaws on a slope at different heights are
+not antipodal; a heavy bar held off its centroid cannot be held; grasps centred on the centroid;
+the ground hidden behind a stone is not planned into."""
 
 from __future__ import annotations
 
@@ -23,10 +25,12 @@ from drystone.grasping.grasp import (
     evaluate_grasp,
     force_closure,
     grasp_distance,
+    grip_utilisation,
     hidden_ground,
     hold_torque_nm,
     plan_segment_grasps,
     sample_grasps,
+    scan_gravity_ee,
     segment_ground_z,
 )
 from drystone.grasping.gripper import GripperConfig, gripper_boxes
@@ -308,3 +312,111 @@ def test_no_grasp_on_a_tilted_slab_reaches_into_the_ground(rng):
         for centre, h in zip(centres, half):
             corners = (centre + signs * h) @ grasp.T_world_ee[:3, :3].T + grasp.T_world_ee[:3, 3]
             assert corners[:, 2].min() >= margin - 0.02  # the ground grid is 4 cm: within half a cell
+
+
+def _prism(section_yz, length_m, rng, count=6000):
+    """Points and normals of a prism along x with the convex cross-section ``section_yz`` (K, 2)."""
+    section = np.asarray(section_yz, dtype=float)
+    ends = (-0.5 * length_m, 0.5 * length_m)
+    vertices = np.vstack([np.column_stack([np.full(len(section), x), section]) for x in ends])
+    mesh = trimesh.Trimesh(vertices).convex_hull
+    points, normals, _ = sample_surface(mesh.vertices, mesh.faces, count, rng=rng)
+    return points, normals, np.asarray(mesh.center_mass)
+
+
+def test_the_grip_utilisation_is_the_closed_form_of_a_squeeze_holding_a_weight_and_a_twist():
+    F, W, d, rho = 60_000.0, 10_000.0, 0.1, 0.03
+    contacts = np.array([[0.0, -0.4, 0.0], [0.0, 0.4, 0.0]])
+    normals = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])  # outward: faces square to the jaws
+    down = np.array([[0.0, 0.0, -1.0]])
+    # the centroid d along the jaw width: each jaw carries W / 2 and half the twist W d
+    use = grip_utilisation(contacts, normals, [d, 0.0, 0.0], W, down, squeeze_n=F, friction_coefficient=MU,
+                           torsion_radius_m=rho)
+    expected = math.hypot(0.5 * W / (MU * F), 0.5 * W * d / (MU * rho * F))
+    assert use == pytest.approx([expected])
+    # no weight: nothing to hold on square faces
+    assert grip_utilisation(contacts, normals, [d, 0.0, 0.0], 0.0, down, squeeze_n=F, friction_coefficient=MU,
+                            torsion_radius_m=rho) == pytest.approx([0.0], abs=1e-12)
+    # both faces tilted by a: the squeeze alone slides along them, tan(a) / mu of the friction,
+    # more than all of it past the friction cone
+    for angle_deg in (20.0, 35.0):
+        a = math.radians(angle_deg)
+        tilted = np.array([[0.0, -math.cos(a), math.sin(a)], [0.0, math.cos(a), math.sin(a)]])
+        use = grip_utilisation(contacts, tilted, np.zeros(3), 0.0, down, squeeze_n=F, friction_coefficient=MU,
+                               torsion_radius_m=rho)
+        assert use == pytest.approx([math.tan(a) / MU])
+        assert bool(use[0] <= 1.0) is (angle_deg < math.degrees(math.atan(MU)))
+
+
+def test_the_twist_the_grip_resists_through_the_scan_is_the_hold_torque():
+    # contacts so small that the twist outweighs the weight's share a thousandfold
+    m, g, F, rho = 1000.0, 9.81, 60_000.0, 1e-4
+    T = make_transform(None, [0.0, 0.0, 1.0])
+    contacts = np.array([[0.0, -0.4, 0.0], [0.0, 0.4, 0.0]])
+    normals = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    gravity = scan_gravity_ee(T[:3, :3])
+    assert np.allclose(np.linalg.norm(gravity, axis=1), 1.0) and np.allclose(gravity[0], [0.0, 0.0, -1.0])
+    assert np.all(-gravity[:, 2] >= math.cos(math.radians(40.0)) - 1e-12)
+    for offset in ([0.1, 0.0, 0.0], [0.0, 0.0, -0.2], [0.1, 0.0, -0.2]):
+        use = grip_utilisation(contacts, normals, offset, m * g, gravity, squeeze_n=F, friction_coefficient=MU,
+                               torsion_radius_m=rho).max()
+        twist = use * 2 * MU * rho * F
+        assert twist == pytest.approx(hold_torque_nm(T, np.zeros(3), T[:3, 3] + offset, m), rel=1e-5)
+
+
+def test_jaws_on_a_slope_at_different_heights_are_not_antipodal(rng):
+    gripper = GripperConfig()
+    height, slope = 0.4, math.radians(25.0)  # 25 deg: within the friction cone of atan(0.6) = 31 deg
+    foot = 0.3 + height * math.tan(slope)
+    T = make_transform(None, [0.0, 0.0, height - 0.5 * gripper.jaw_height_m + 0.03])
+    # one vertical side, one sloped: the jaw on the vertical side touches it along its whole
+    # height, the other only at its lower edge, where the slope bulges out most: the line between
+    # them rises 13 deg where the slope's normal pushes 25 deg down, 38 deg apart
+    points, normals, centroid = _prism([[-0.3, 0.0], [foot, 0.0], [0.3, height], [-0.3, height]], 0.8, rng)
+    target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid,
+                         obstacles_world=np.zeros((0, 3)))
+    check = evaluate_grasp(T, 1.0, target)
+    assert not check.ok and check.reason == "not_antipodal"
+    # both sides sloped alike: the jaws touch both at their lower edges, the line between them
+    # lies 25 deg from each normal, within the cones
+    points, normals, centroid = _prism([[-foot, 0.0], [foot, 0.0], [0.3, height], [-0.3, height]], 0.8, rng)
+    target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid,
+                         obstacles_world=np.zeros((0, 3)))
+    assert evaluate_grasp(T, 1.2, target).ok
+
+
+def test_a_heavy_bar_is_held_near_its_centroid_and_not_far_from_it(rng):
+    gripper = GripperConfig()
+    bar = np.array([2.0, 0.4, 0.4])
+    mesh = trimesh.creation.box(bar)
+    mesh.apply_translation([0.0, 0.0, 0.5 * bar[2]])
+    points, normals, _ = sample_surface(mesh.vertices, mesh.faces, 4000, rng=rng)
+    mass = 1500.0
+    target = GraspTarget(points_world=points, normals_world=normals, centroid_world=[0.0, 0.0, 0.5 * bar[2]],
+                         obstacles_world=np.zeros((0, 3)), mass_kg=mass)
+    z = bar[2] - 0.5 * gripper.jaw_height_m + 0.03
+    # across the bar from above: centred, the jaws carry its weight; 0.5 m along it, its weight
+    # twists them by 7.4 kN m, three times what two 5 cm contacts resist at 60 kN
+    assert evaluate_grasp(make_transform(None, [0.0, 0.0, z]), 0.7, target).ok
+    assert evaluate_grasp(make_transform(None, [0.5, 0.0, z]), 0.7, target).reason == "cannot_hold"
+    found = sample_grasps(target, rng=rng, config=GraspConfig(sample_count=60, centre_on_centroid=False))
+    assert found.ok
+    offsets = np.array([abs(grasp.T_world_ee[0, 3]) for grasp in found.grasps])
+    holding = np.array([grasp.cost_terms["holding"] for grasp in found.grasps])
+    # every valid grasp lies within the lever the twist allows, and the farther the higher its cost
+    lever = 2 * MU * (2 / 3) * GraspConfig().holding_radius_m * gripper.closing_force_n / (mass * 9.81)
+    assert offsets.max() < lever + 0.05
+    assert np.corrcoef(offsets, holding)[0, 1] > 0.8
+
+
+def test_the_grip_utilisation_checks_its_inputs():
+    contacts = np.array([[0.0, -0.4, 0.0], [0.0, 0.4, 0.0]])
+    normals = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    down = np.array([[0.0, 0.0, -1.0]])
+    options = dict(squeeze_n=60_000.0, friction_coefficient=MU, torsion_radius_m=0.03)
+    with pytest.raises(InputError, match=r"contacts_ee must be \(2, 3\), got \(3, 3\)"):
+        grip_utilisation(np.zeros((3, 3)), normals, np.zeros(3), 1.0, down, **options)
+    with pytest.raises(InputError, match="squeeze_n must be positive"):
+        grip_utilisation(contacts, normals, np.zeros(3), 1.0, down, **{**options, "squeeze_n": 0.0})
+    with pytest.raises(InputError, match="spins must be a positive integer"):
+        scan_gravity_ee(np.eye(3), spins=0)

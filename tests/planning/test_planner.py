@@ -97,3 +97,33 @@ def test_fragile_chosen_placements_are_rejected_and_the_subset_solved_again(plan
 def test_the_robust_placements_of_boxes_on_the_ground_all_pass_the_check(planned):
     _, result = planned
     assert result.counts["fragile"] == 0 and result.counts["release-checked"] >= result.counts["chosen"]
+
+
+def test_after_a_fragile_round_the_best_unchecked_survivors_are_checked_in_one_batch(planned, monkeypatch):
+    """RobustnessConfig.pool: the second round checks, with the new choice, the best unchecked
+    survivors up to the pool size; with pool 0 only the chosen placements are ever checked."""
+    import drystone.planning.planner as planner
+    from drystone.planning.physics_check import RobustnessConfig
+
+    stones, plain = planned
+    wall = wall_from_design(WallDesign(name="low", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    index = [s.id for s in stones].index(plain.placements[0].stone_id)
+
+    def run(pool):
+        checked = []
+
+        def release_check(world, scene, inventory, stone_index, T_world_stone, parts, *, rng, config, executor):
+            checked.append(len(stone_index))
+            return np.where(np.asarray(stone_index) == index, config.releases, 0)
+
+        monkeypatch.setattr(planner, "release_check", release_check)
+        config = PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300), robustness=RobustnessConfig(pool=pool))
+        return plan(scene, wall, stones, config=config, executor=LocalExecutor(1)), checked
+
+    pooled, checked = run(5)
+    assert pooled.ok and len(checked) >= 2 and checked[0] == len(plain.placements)
+    assert checked[1] == min(5, pooled.counts["placeable"] - checked[0]) > 1  # more than the one new choice
+    alone, checked_alone = run(0)
+    assert sum(checked_alone) == alone.counts["release-checked"] < pooled.counts["release-checked"]

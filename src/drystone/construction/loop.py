@@ -190,9 +190,11 @@ class BuildConfig:
 
     def planner(self) -> PlannerConfig:
         # the robustness check releases the chosen placements with this build's own execution error
+        # and fails a release where the supervisor would take the stone out
+        robustness = RobustnessConfig(execution=self.execution, fail_distance_m=self.fell_distance_m,
+                                      fail_rotation_deg=self.settled_badly_deg)
         return PlannerConfig(seeding=SeedingConfig(max_seeds=self.planner_seeds), top=self.planner_top,
-                             passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed,
-                             robustness=RobustnessConfig(execution=self.execution))
+                             passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed, robustness=robustness)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -24,28 +24,43 @@ closure shoves the stone before the second jaw arrives, one of the paper's failu
 Validity (`evaluate_grasp`), in this order, each failure counted under its name in
 `GraspSet.rejected`: ``collision`` (an obstacle point within the margin of a box, or between
 the jaws where they close), ``no_contact`` (too few object points between the jaws, or a closed
-width outside the opening range), ``not_antipodal`` (no contact on a jaw whose surface normal
-lies within the friction cone of that jaw's closing direction: the two-finger condition of
-Nguyen 1988; it rejects pinches across an edge or a wedge), ``no_force_closure`` (the friction
-cone wrenches of the antipodal contacts about the centroid do not positively span R^6),
-``cannot_hold`` (with a known or estimated mass: the largest gravity torque about the closing
-axis at the grasp pose and through the scan's tilt and spin, `hold_torque_nm`, times
-``hold_safety_factor`` exceeds the jaws' twist resistance 2 (2/3) mu F r, or the weight exceeds
-2 mu F; force closure says a grasp can resist every wrench, not that the squeeze suffices) and
-``unreachable`` (`drystone.grasping.gripper.reach`).
+width outside the opening range), ``not_antipodal`` (the two-finger condition of Nguyen 1988:
+no contact on a jaw whose surface normal lies within the friction cone of that jaw's closing
+direction, or the line between the two jaws' contacts, the centres of their patches, outside the
+friction cone about either patch's mean normal; it rejects pinches across an edge or a wedge,
+and jaws that touch a slope at different heights: there the squeeze alone slides the stone in
+the hand until its contacts line up), ``no_force_closure`` (the friction cone wrenches of the
+antipodal contacts about the centroid do not positively span R^6), ``cannot_hold`` (with a
+known or estimated mass: `grip_utilisation` of the weight times ``hold_safety_factor`` above 1
+in some gravity direction of the hold and the scan, `scan_gravity_ee`; force closure says a
+grasp can resist every wrench, not that the squeeze suffices) and ``unreachable``
+(`drystone.grasping.gripper.reach`).
 
-Contact model: a point contact with Coulomb friction at each object point on a jaw's contact
-patch, its normal the object's surface normal there (the cloud's normal), the friction cone
-linearised by ``friction_cone_edges`` edges. Force closure: the wrenches w = (f, (p - c) x f / L)
-(c the centroid, L the grasp's size) positively span R^6, tested as rank 6 plus each of the twelve
-unit wrenches +-e_i being a non-negative combination of W's columns (NNLS, 12 x ~0.05 ms instead
-of a linear program's ~8 ms); `Grasp.closure_margin` is the smallest 1 / sum(lam) over them.
+Contact model of force closure: a point contact with Coulomb friction at each object point on a
+jaw's contact patch, its normal the object's surface normal there (the cloud's normal), the
+friction cone linearised by ``friction_cone_edges`` edges. Force closure: the wrenches
+w = (f, (p - c) x f / L) (c the centroid, L the grasp's size) positively span R^6, tested as rank
+6 plus each of the twelve unit wrenches +-e_i being a non-negative combination of W's columns
+(NNLS, 12 x ~0.05 ms instead of a linear program's ~8 ms); `Grasp.closure_margin` is the
+smallest 1 / sum(lam) over them.
+
+Contact model of the hold: a rigid pad on a rigid stone touches it at one place per jaw, not
+over its whole patch: one soft-finger contact at each patch's centre, with the patch's mean
+normal and the torsional friction of a disc of radius ``holding_radius_m`` (`grip_utilisation`).
+Through the lift, the tilt and the spin of the scan the weight turns in the hand; the squeeze's
+slide along a tilted contact, the weight's share, the couple that carries the weight's moment
+across the contact line and the twist about that line must all stay within each contact's
+elliptic limit surface. Why: the slips in the hand of the grasping benchmark (seed 11, 8 of 35
+executed grasps) came from jaws touching a slope at a pad's lower edge, the contact line 33-44
+degrees from the patch normal (the cone's half angle is 31: the squeeze slid the stone until its
+contacts lined up), and from stones of 1.2-1.8 t twisting about the contact line; the closing
+axis and the single points within the cone, tested before, saw neither.
 
 Ranking (the "task-specific heuristic cost", lower is better), each term in [0, 1] times its
 weight in `GraspConfig`: ``centring`` (distance from the centroid to the closing line through the
 contact patches' centre, over the stone's half size: off-centre grasps twist in the jaws),
-``holding`` (the ratio that ``cannot_hold`` tests, times the safety factor: in [0, 1] for valid
-grasps; 0 when the mass is unknown: heavy stones must be held centred),
+``holding`` (the utilisation that ``cannot_hold`` tests: in [0, 1] for valid grasps, how much of
+the friction the hold takes in its worst orientation; 0 when the mass is unknown),
 ``contact_area`` (1 - the smaller jaw's contact patch area over a quarter of the pad area),
 ``from_above`` ((1 - z_ee . up) / 2: the arm works best from above), ``clearance`` (1 - the
 distance of the obstacles from the gripper over ``clearance_reference_m``) and ``wrist_effort``
@@ -108,18 +123,21 @@ class GraspConfig:
     """Weight of the ``centring`` cost term."""
     weight_holding: float = 6.0
     """Weight of the ``holding`` cost term (raised from 3: in simulation the gravity torque about
-    the closing axis predicted a slip in the hand better than any other term)."""
+    the closing axis predicted a slip in the hand better than any other term; the term is now the
+    whole grip's utilisation, of which that torque is a part)."""
     holding_radius_m: float = 0.05
-    """Radius r of each jaw's contact patch: the two jaws resist a twist about the closing axis
-    with 2 (2/3) mu F r (Coulomb friction under uniform pressure on a disc; the simulation's
-    torsional friction, `drystone.sim.grasp_sim.SimGripper.torsional_friction_m`, is the same
-    2/3 mu r)."""
-    hold_safety_factor: float = 2.0
-    """``cannot_hold``: the largest gravity torque about the closing axis, at the grasp pose and
-    through the scan (tilted by ``scan_tilt_deg``, spun a whole turn), times this must stay
-    within what the jaws resist (``holding_radius_m``); only when the mass is known or estimated.
-    2 leaves room for the partial view's centroid error (centimetres) and the jaws touching a
-    convex stone at single points; 4 left heavy elongated stones without any grasp."""
+    """Radius r of each jaw's contact: its torsional friction is (2/3) mu r times its normal force
+    (Coulomb friction under uniform pressure on a disc; the simulation's torsional friction,
+    `drystone.sim.grasp_sim.SimGripper.torsional_friction_m`, is the same 2/3 mu r). A fixed
+    radius, not the patch's extent: two rigid bodies press on a few asperities, not uniformly."""
+    hold_safety_factor: float = 1.0
+    """``cannot_hold``: the weight times this must stay within the friction of the two contacts
+    (`grip_utilisation` <= 1) at the grasp pose and through the scan (tilted by ``scan_tilt_deg``,
+    spun a whole turn); only when the mass is known or estimated. The estimate is already high
+    (the solid under a partial view down to the ground: +10 to +44 % on the benchmark's stones)
+    and the contact is a point's, not the patch's. Measured (`benchmarks/grasping.py`, seed 11,
+    26 stones): 2 and 1.5 left the heaviest elongated stones (1.5-1.8 t) without any grasp (3
+    and 1 stones), 1 planned every stone, 96 % held at the first attempt."""
     scan_tilt_deg: float = 40.0
     """Tilt of the EE z axis from vertical while the stone spins for its scan (paper, "Scanning";
     `drystone.sim.grasp_sim.GraspSimConfig.tilt_deg`)."""
@@ -507,6 +525,18 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
         facing = facing[_farthest_points(object_ee[facing][:, [0, 2]], config.max_contacts_per_jaw)]
         chosen.append(facing)
         jaws.append(np.full(len(facing), jaw, dtype=np.int8))
+    # Two-finger condition on the contacts the rigid pads make (Nguyen 1988): the line between the
+    # patches' centres inside both friction cones (about their mean normals), not only the closing axis.
+    centres = np.array([object_ee[p].mean(axis=0) for p in patches])
+    mean_normals = np.array([target.normals_world[object_index[p]].mean(axis=0) for p in patches]) @ T[:3, :3]
+    norms = np.linalg.norm(mean_normals, axis=1)
+    if not np.all(norms > 1e-9):
+        return GraspCheck(ok=False, reason="not_antipodal", grasp=None)
+    mean_normals /= norms[:, None]
+    line = centres[1] - centres[0]
+    length = float(np.linalg.norm(line))
+    if length < 1e-6 or -mean_normals[0] @ line < cos_cone * length or mean_normals[1] @ line < cos_cone * length:
+        return GraspCheck(ok=False, reason="not_antipodal", grasp=None)
     contacts_index = object_index[np.concatenate(chosen)]
     contacts = target.points_world[contacts_index]
     normals = target.normals_world[contacts_index]
@@ -515,8 +545,8 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
     if closure <= 0:
         return GraspCheck(ok=False, reason="no_force_closure", grasp=None)
     patches_ee = [object_ee[c] for c in chosen]
-    hold = _hold_ratio(T, patches_ee, target, g, config)
-    if hold * config.hold_safety_factor > 1.0:
+    hold = _hold_utilisation(T, centres, mean_normals, target, g, config)
+    if hold > 1.0:
         return GraspCheck(ok=False, reason="cannot_hold", grasp=None)
     if arm is not None and not reach(T, arm, T_world_base).ok:
         return GraspCheck(ok=False, reason="unreachable", grasp=None)
@@ -553,17 +583,94 @@ def hold_torque_nm(T_world_ee: np.ndarray, line_point_ee: np.ndarray, centroid_w
     return max(at_grasp, weight * scan)
 
 
-def _hold_ratio(T, patches_ee, target: GraspTarget, gripper: GripperConfig, config: GraspConfig) -> float:
-    """What holding the stone takes over what the jaws give: the larger of the gravity torque
-    about the closing axis (`hold_torque_nm`) over 2 (2/3) mu F r and the weight over 2 mu F;
-    0 when the mass is unknown."""
+def grip_utilisation(contacts_ee: np.ndarray, normals_ee: np.ndarray, centroid_ee: np.ndarray, weight_n: float,
+                     gravity_ee: np.ndarray, *, squeeze_n: float, friction_coefficient: float,
+                     torsion_radius_m: float) -> np.ndarray:
+    """How much of the friction two jaw contacts have the held stone takes, per gravity direction.
+
+    contacts_ee (2, 3) metres: where the jaw at -y and the jaw at +y touch the stone; normals_ee
+    (2, 3) the stone's outward unit normals there; centroid_ee (3,); weight_n the stone's weight;
+    gravity_ee (G, 3) unit directions of gravity (all in one frame, the EE's: y the closing axis).
+    Returns (G,): the larger over the two contacts of sqrt((t / (mu N))^2 + (tau / (mu rho N))^2),
+    <= 1 where the contacts hold the stone still (an elliptic limit surface of a soft finger,
+    Howe and Cutkosky 1996, the same as MuJoCo's elliptic cones with torsion); inf where a contact
+    would have to pull.
+
+    Rigid body statics of two soft-finger contacts c0, c1 (e their unit line, L apart, m their
+    midpoint): each jaw pushes with its squeeze F along y, i.e. S = F / |e_y| along e; the weight W
+    is shared equally, -W / 2 at each; its moment M = (g - m) x W about the midpoint is taken by the
+    couple of tangential forces +-(e x M) / L for the part across e, and by the contacts'
+    torsional friction for the part along e, M . e, split in proportion to their capacities
+    mu rho N (rho = ``torsion_radius_m``: 2/3 r for a patch of radius r under uniform pressure). The
+    contact force f_j = +-S e - W / 2 -+ (e x M) / L then has a normal part N = -f . n and a
+    tangential part t.
+    """
+    contacts = np.asarray(contacts_ee, dtype=float)
+    inward = -np.asarray(normals_ee, dtype=float)
+    gravity = np.asarray(gravity_ee, dtype=float)
+    for name, array in (("contacts_ee", contacts), ("normals_ee", inward)):
+        if array.shape != (2, 3):
+            raise InputError(f"{name} must be (2, 3), got {array.shape}")
+    if gravity.ndim != 2 or gravity.shape[1] != 3:
+        raise InputError(f"gravity_ee must be (G, 3), got {gravity.shape}")
+    for name, value in (("squeeze_n", squeeze_n), ("friction_coefficient", friction_coefficient),
+                        ("torsion_radius_m", torsion_radius_m)):
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(f"{name} must be positive, got {value!r}")
+    if not (math.isfinite(weight_n) and weight_n >= 0):
+        raise InputError(f"weight_n must be >= 0, got {weight_n!r}")
+    line = contacts[1] - contacts[0]
+    length = float(np.linalg.norm(line))
+    if length < 1e-9:
+        return np.full(len(gravity), math.inf)
+    e = line / length
+    midpoint = contacts.mean(axis=0)
+    W = float(weight_n) * gravity
+    M = np.cross(np.asarray(centroid_ee, dtype=float) - midpoint, W)
+    couple = np.cross(e, M) / length
+    squeeze = float(squeeze_n) / max(abs(float(e[1])), 1e-6)
+    twist = np.abs(M @ e)
+    forces = np.stack([squeeze * e - 0.5 * W - couple, -squeeze * e - 0.5 * W + couple], axis=1)  # (G, 2, 3)
+    normal = np.einsum("gjk,jk->gj", forces, inward)
+    tangential = np.linalg.norm(forces - normal[:, :, None] * inward[None], axis=2)
+    mu = float(friction_coefficient)
+    pushing = np.all(normal > 0, axis=1)
+    normal = np.maximum(normal, 1e-12)
+    capacity = mu * float(torsion_radius_m) * normal
+    torsion = twist[:, None] * capacity / capacity.sum(axis=1, keepdims=True)
+    use = np.sqrt((tangential / (mu * normal)) ** 2 + (torsion / capacity) ** 2).max(axis=1)
+    return np.where(pushing, use, math.inf)
+
+
+def scan_gravity_ee(R_world_ee: np.ndarray, *, scan_tilt_deg: float = 40.0, spins: int = 12) -> np.ndarray:
+    """(1 + 3 spins, 3) unit directions of gravity in the EE frame while a stone is held: at the
+    grasp pose (R_world_ee (3, 3)), and with EE z tilted 0, half and all of ``scan_tilt_deg`` from
+    vertical at ``spins`` angles of the spin about it (the lift, the tilt and the scan's turn)."""
+    R = np.asarray(R_world_ee, dtype=float)
+    if R.shape != (3, 3):
+        raise InputError(f"R_world_ee must be (3, 3), got {R.shape}")
+    if not (isinstance(spins, int) and spins >= 1):
+        raise InputError(f"spins must be a positive integer, got {spins!r}")
+    tilt = np.radians([0.0, 0.5 * scan_tilt_deg, scan_tilt_deg])[:, None]
+    spin = np.linspace(0.0, 2 * np.pi, spins, endpoint=False)[None, :]
+    scan = np.stack([np.sin(tilt) * np.cos(spin), np.sin(tilt) * np.sin(spin), -np.cos(tilt) * np.ones_like(spin)],
+                    axis=-1).reshape(-1, 3)
+    return np.vstack([R.T @ -_UP, scan])
+
+
+def _hold_utilisation(T, centres_ee, normals_ee, target: GraspTarget, gripper: GripperConfig,
+                      config: GraspConfig) -> float:
+    """The worst `grip_utilisation` through the hold and the scan of the stone's weight times
+    ``hold_safety_factor``, on the patches' centres and mean normals; 0 when the mass is unknown."""
     if target.mass_kg is None:
         return 0.0
-    centre = np.mean([p.mean(axis=0) for p in patches_ee], axis=0)
-    torque = hold_torque_nm(T, centre, target.centroid_world, target.mass_kg, scan_tilt_deg=config.scan_tilt_deg)
-    squeeze = gripper.friction_coefficient * gripper.closing_force_n
-    twist_capacity = 2 * (2.0 / 3.0) * squeeze * config.holding_radius_m
-    return max(torque / twist_capacity, target.mass_kg * GRAVITY_M_S2 / (2 * squeeze))
+    centroid_ee = (target.centroid_world - T[:3, 3]) @ T[:3, :3]
+    use = grip_utilisation(centres_ee, normals_ee, centroid_ee,
+                           config.hold_safety_factor * target.mass_kg * GRAVITY_M_S2,
+                           scan_gravity_ee(T[:3, :3], scan_tilt_deg=config.scan_tilt_deg),
+                           squeeze_n=gripper.closing_force_n, friction_coefficient=gripper.friction_coefficient,
+                           torsion_radius_m=(2.0 / 3.0) * config.holding_radius_m)
+    return float(use.max())
 
 
 def _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, gripper, config, arm,
@@ -573,7 +680,7 @@ def _cost_terms(T, opening_m, object_ee, obstacles_ee, patches_ee, target, gripp
     centre = np.mean([p.mean(axis=0) for p in patches_ee], axis=0)
     offset_m = math.hypot(centroid_ee[0] - centre[0], centroid_ee[2] - centre[2])
     centring = min(1.0, offset_m / size)
-    holding = min(1.0, hold * config.hold_safety_factor)
+    holding = min(1.0, hold)
     pad_area = gripper.jaw_width_m * gripper.jaw_height_m
     areas = [_patch_area(p[:, [0, 2]]) for p in patches_ee]
     contact_area = 1.0 - min(1.0, min(areas) / (0.25 * pad_area))
@@ -821,9 +928,11 @@ __all__ = [
     "force_closure",
     "grasp_distance",
     "grasp_frames",
+    "grip_utilisation",
     "hidden_ground",
     "hold_torque_nm",
     "plan_segment_grasps",
     "sample_grasps",
+    "scan_gravity_ee",
     "segment_ground_z",
 ]

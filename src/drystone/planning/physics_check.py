@@ -250,36 +250,52 @@ class RobustnessConfig:
     badly and were taken out, 16 in the wall, FS sliding 0.21 and overturning 0.60 (the wall's top
     unstable), void ratio 0.46. Before both (another code state, old TICR defaults): 4 of 22 taken out.
 
-    Cost: releases x the chosen placements per round, a few tens of drops per planner iteration
-    (it added 0.5-6 s per planner iteration to the subset stage in those runs, loaded)."""
+    Those runs failed a release at 10 cm / 10 deg. Late in a build that rejected almost every
+    survivor (`drystone run`, seed 0, loaded, one worker: 17 of 18 checked in one iteration, 7 of
+    7 in the last) and the demo stopped short of complete (17 stones, the top over 79 % of the
+    design, complete at 80 %; with ``pool`` 24 as well: 14 stones, 49 %; allowing one failed
+    release of three: 16 stones, 78 %, 2 taken out, smallest FS sliding 1.43). Failing a release
+    where the loop's supervisor would take the stone out (30 cm / 30 deg, the defaults now; the
+    loop passes its own thresholds) with ``pool`` 24: the demo wall complete after 4 planner
+    iterations, 17 stones, none taken out, every stone at rest at the end, void ratio 0.432,
+    smallest safety factors 3.16 sliding and 8.74 overturning, the middle-third rule met (it
+    checked 159 placements and rejected 41). One run each: the loop is chaotic (a different
+    choice early on changes the wall), so these show what can happen, not rates.
+
+    Cost: releases x the checked placements, up to a few hundred drops per planner iteration late
+    in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded)."""
 
     releases: int = 3
     """Releases per checked placement (0: no check)."""
     max_failures: int = 0
     """A placement that fails more releases than this is rejected ("fragile")."""
-    fail_distance_m: float = 0.1
-    """A release after which the stone's centroid moved this far has failed."""
-    fail_rotation_deg: float = 10.0
+    fail_distance_m: float = 0.3
+    """A release after which the stone's centroid moved this far has failed (the construction
+    loop passes its supervisor's ``fell_distance_m``: the check rejects what would be taken out)."""
+    fail_rotation_deg: float = 30.0
     """A release after which the stone turned this far has failed."""
     time_s: float = 3.0
     """Simulated seconds per release (the construction loop settles for 3 s)."""
     rounds: int = 12
     """Subset solves: after each, the newly chosen placements are checked and the fragile ones
-    excluded; the fragile ones of the last round are dropped without another solve. With 4, late
-    iterations of the demo ran out of rounds at one candidate per round (14 stones, the wall's top
-    over 48 % of the design, loaded, one worker); with 12 (`drystone run`, quiet, 2 workers):
-    15 stones, none fell, its top over 68 % of the design, void ratio 0.48, smallest safety factors
-    1.64 sliding and 6.89 overturning, 6.6 min of compute; it stopped when every chosen placement
-    failed the check."""
+    excluded; the fragile ones of the last round are dropped without another solve. With 4 (and
+    10 cm / 10 deg, no pool), late iterations of the demo ran out of rounds at one candidate per
+    round (14 stones, the wall's top over 48 % of the design, loaded, one worker); with 12 (quiet,
+    2 workers): 15 stones, none fell, its top over 68 % of the design, 6.6 min of compute."""
+    pool: int = 24
+    """From the second round on, each round checks, with the newly chosen placements, the best
+    unchecked survivors by fitness up to this many in all (in one batch): late in a build most
+    survivors are fragile and the rounds would otherwise check one or two a round (0: only the
+    chosen ones)."""
     execution: ExecutionErrorConfig = field(
         default_factory=lambda: ExecutionErrorConfig(position_sigma_m=0.03, rotation_sigma_deg=3.0))
     """The sampled release error: the demo's (`drystone run`: 3 cm, 3 deg). A loop with another
     machine error should pass its own."""
 
     def __post_init__(self) -> None:
-        if self.releases < 0 or self.max_failures < 0 or self.rounds < 1:
-            raise InputError(f"releases and max_failures must be >= 0 and rounds >= 1, got {self.releases}, "
-                             f"{self.max_failures} and {self.rounds}")
+        if self.releases < 0 or self.max_failures < 0 or self.rounds < 1 or self.pool < 0:
+            raise InputError(f"releases, max_failures and pool must be >= 0 and rounds >= 1, got {self.releases}, "
+                             f"{self.max_failures}, {self.pool} and {self.rounds}")
         for name in ("fail_distance_m", "fail_rotation_deg", "time_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):

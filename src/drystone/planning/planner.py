@@ -304,6 +304,12 @@ def _robust_subset(subset, fitness: np.ndarray, conflicts: np.ndarray, keep: np.
     weights = fitness.copy()
     for round_ in range(robust.rounds):
         new = subset.chosen[verdict[subset.chosen] == 0]
+        if round_ > 0 and len(new) < robust.pool:
+            # after a round with fragile choices, check the best unchecked survivors with them
+            unchecked = np.flatnonzero((verdict == 0) & (weights > 0))
+            unchecked = unchecked[~np.isin(unchecked, new)]
+            best = unchecked[np.argsort(-weights[unchecked], kind="stable")][:robust.pool - len(new)]
+            new = np.concatenate([new, best])
         if len(new):
             failures = release_check(world, scene, inventory, checked.stone_index[keep[new]], checked.T_world_stone[keep[new]],
                                      parts, rng=rng, config=robust, executor=executor)
