@@ -111,7 +111,8 @@ def _build_progress(console):
                           f"{figures['top_m']:.2f} of {figures['design_height_m']:.2f} m")
         elif what == "reached":
             reached, target = figures["fraction"], figures["target"]
-            eta = f", ETA ~{elapsed * (target - reached) / reached / 60:.0f} min" if 0 < reached < target else ""
+            # linear in the share reached; not before a tenth of it (a sliver of the top extrapolates to days)
+            eta = f", ETA ~{elapsed * (target - reached) / reached / 60:.0f} min" if 0.1 * target <= reached < target else ""
             console.print(f"[{elapsed:6.0f} s] {figures['placed']} stones in the wall; its top reaches the design's over "
                           f"{100 * reached:.0f} % of it (complete at {100 * target:.0f} %){eta}")
         elif what == "planned":

@@ -64,3 +64,26 @@ def test_seeding_is_deterministic(wall, ground, wall_inventory):
 def test_no_seeds_without_a_rim(wall, wall_inventory):
     rim = find_rim(wall, Scene.flat_ground((-3.0, -4.0), (13.0, 4.0), z_m=5.0))
     assert len(seed_candidates(wall, rim, wall_inventory[:5])) == 0
+
+
+def test_seeds_spread_over_the_seed_frames(wall, ground, wall_inventory):
+    """SeedingConfig.frame_correspondences and spread_over_frames: each frame's seeds come closest
+    first, every frame's k-th seed before any frame's (k + 1)-th, and nearly every seed frame of
+    the rim over a first course gets seeds (with the paper's pairing alone, far fewer do)."""
+    from drystone.planning.seeding import SeedingConfig
+
+    scene, _ = lay_course(wall, ground, wall_inventory[:24])
+    rim = find_rim(wall, scene)
+    config = SeedingConfig(max_seeds=3000, frame_correspondences=60, spread_over_frames=True)
+    seeds = seed_candidates(wall, rim, wall_inventory, config=config)
+    paper = seed_candidates(wall, rim, wall_inventory, config=SeedingConfig(max_seeds=3000))
+    assert len(seeds) == 3000
+    rank = np.zeros(len(seeds), dtype=np.int64)
+    count: dict[int, int] = {}
+    for i, frame in enumerate(seeds.rim_index.tolist()):
+        rank[i] = count.get(frame, 0)
+        count[frame] = rank[i] + 1
+    assert np.all(np.diff(rank) >= 0)
+    for frame in count:
+        assert np.all(np.diff(seeds.descriptor_distance[seeds.rim_index == frame]) >= 0)
+    assert len(count) >= 0.9 * rim.is_seed.sum() > len(np.unique(paper.rim_index))

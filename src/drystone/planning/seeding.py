@@ -7,7 +7,10 @@ it fits have alike descriptors. Each stone edge frame is paired with its k close
 descriptor space (k = 10); each pair registers the edge frame onto the rim frame, which gives a
 candidate pose T_world_stone = T_world_rim inv(T_stone_edge). Poses with a low depth-to-height
 ratio (a stone standing on end, likely to topple; ref. 41) or a centroid outside M_b are dropped
-and the n = 2x10^4 pairs with the closest descriptors are kept.
+and the n = 2x10^4 pairs with the closest descriptors are kept. Optionally (not in the paper;
+SeedingConfig.frame_correspondences, spread_over_frames) each seed frame is also paired with its
+closest edges and the n are kept round robin over the seed frames, so that every socket of the
+rim gets candidates, not only the frames whose descriptors happen to be near many edges.
 """
 
 from __future__ import annotations
@@ -33,6 +36,21 @@ class SeedingConfig:
     """k: seed frames paired with each stone edge frame (paper: k about 10)."""
     max_seeds: int = 20_000
     """n: candidates kept (paper: about 2x10^4)."""
+    frame_correspondences: int = 0
+    """Each seed frame is also paired with its this many closest stone edge frames in descriptor
+    space (0: only the paper's edge-to-frame pairs). Not in the paper. The edges' k nearest frames
+    are a few "hub" frames (nearest-neighbour hubness): on the demo wall at 14 stones, 1000-1150
+    of the 6000 edge-to-frame pairs went to each of five frames on its high end and none to the 24
+    frames of its low end, where stones were needed. With 60 and ``spread_over_frames`` every seed
+    frame of that rim got about 46 of the 3000 seeds, but the closed loop did not do better
+    (`drystone run`, loaded, one worker each): seed 0 stopped at 16 stones with the top over 78 %
+    of the design (17 stones and complete without), seed 1 completed with 13 stones, 2 taken out
+    and a smallest sliding safety factor of 0.98 (14 stones and 66 % without): late in the build
+    the low sockets' candidates still ended penetrating their neighbours. Off by default."""
+    spread_over_frames: bool = False
+    """Keep the n seeds round robin over the seed frames (each frame's closest pair first, then
+    each frame's second, ...) instead of the n closest pairs overall (the paper), so that every
+    socket of the rim gets candidates. Not in the paper; see ``frame_correspondences``."""
     min_depth_to_height: float = 0.6
     """Candidates whose extent into the wall is less than this times their height are dropped.
     The paper prefilters "a low depth-to-height ratio" without a number; masons set stones with
@@ -49,7 +67,8 @@ class SeedingConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class Seeds:
-    """The seeded candidates S, best descriptor match first."""
+    """The seeded candidates S: round robin over the seed frames, each frame's best descriptor match
+    first (SeedingConfig.spread_over_frames; else best match first overall)."""
 
     stone_ids: tuple[str, ...]
     """The inventory's stone ids; stone_index indexes this."""
@@ -156,12 +175,33 @@ def seed_candidates(
     k = min(config.correspondences, len(seed_rims))
     distance, nearest = cKDTree(rim_descriptors).query(edge_descriptors, k=k)
     distance, nearest = distance.reshape(len(edge_stone), k), nearest.reshape(len(edge_stone), k)
+    edge_of, frame_of, pair_distance = np.repeat(np.arange(len(edge_stone)), k), nearest.ravel(), distance.ravel()
+    k_frame = min(config.frame_correspondences, len(edge_stone))
+    if k_frame:
+        # each seed frame with its closest edges as well (SeedingConfig.frame_correspondences)
+        back_distance, back_nearest = cKDTree(edge_descriptors).query(rim_descriptors, k=k_frame)
+        back_distance, back_nearest = back_distance.reshape(len(seed_rims), k_frame), back_nearest.reshape(len(seed_rims), k_frame)
+        edge_of = np.concatenate([edge_of, back_nearest.ravel()])
+        frame_of = np.concatenate([frame_of, np.repeat(np.arange(len(seed_rims)), k_frame)])
+        pair_distance = np.concatenate([pair_distance, back_distance.ravel()])
+        _, unique = np.unique(edge_of * len(seed_rims) + frame_of, return_index=True)
+        edge_of, frame_of, pair_distance = edge_of[unique], frame_of[unique], pair_distance[unique]
 
-    # Every (edge, side, rim) triple: both frames of each edge go onto each of its k rim frames.
-    pairs_edge = np.repeat(np.arange(len(edge_stone)), 2 * k)
-    pairs_side = np.tile(np.repeat([0, 1], k), len(edge_stone)).astype(np.int8)
-    pairs_rim = seed_rims[np.tile(nearest, (1, 2)).ravel()]
-    pairs_distance = np.tile(distance, (1, 2)).ravel()
+    # Every (edge, side, rim) triple: both frames of each edge go onto each rim frame it is paired
+    # with; per edge, its side-0 pairs and then its side-1 pairs (the order breaks ties below).
+    by_edge = np.argsort(edge_of, kind="stable")
+    edge_of, frame_of, pair_distance = edge_of[by_edge], frame_of[by_edge], pair_distance[by_edge]
+    first = np.searchsorted(edge_of, edge_of, side="left")
+    size = np.searchsorted(edge_of, edge_of, side="right") - first
+    side_0 = first + np.arange(len(edge_of))  # 2 first + (position within the edge's pairs)
+    side_1 = side_0 + size
+    pairs_edge = np.empty(2 * len(edge_of), dtype=np.int64)
+    pairs_side = np.empty(2 * len(edge_of), dtype=np.int8)
+    pairs_rim = np.empty(2 * len(edge_of), dtype=np.int64)
+    pairs_distance = np.empty(2 * len(edge_of))
+    for slots, side in ((side_0, 0), (side_1, 1)):
+        pairs_edge[slots], pairs_side[slots] = edge_of, side
+        pairs_rim[slots], pairs_distance[slots] = seed_rims[frame_of], pair_distance
     T_stone_edge = np.stack([stones[s].edges.T_stone_edge[e] for s, e in zip(edge_stone, edge_local)])  # (E, 2, 4, 4)
     T_edge_stone = np.linalg.inv(T_stone_edge[pairs_edge, pairs_side])
     T_world_stone = rim.T_world_rim[pairs_rim] @ T_edge_stone
@@ -187,7 +227,16 @@ def seed_candidates(
         sign_type=igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER,
     )
     keep = np.flatnonzero((ratio >= config.min_depth_to_height) & (outside <= config.max_centroid_outside_m))
-    order = keep[np.lexsort((keep, pairs_distance[keep]))][: config.max_seeds]
+    order = keep[np.lexsort((keep, pairs_distance[keep]))]
+    if config.spread_over_frames and len(order):
+        # round robin over the seed frames: every frame's closest pair, then every frame's second, ...
+        rank = np.empty(len(order), dtype=np.int64)
+        frame = pairs_rim[order]
+        by_frame = np.argsort(frame, kind="stable")
+        starts = np.flatnonzero(np.r_[True, frame[by_frame][1:] != frame[by_frame][:-1]])
+        rank[by_frame] = np.arange(len(order)) - np.repeat(starts, np.diff(np.r_[starts, len(order)]))
+        order = order[np.lexsort((np.arange(len(order)), rank))]
+    order = order[: config.max_seeds]
     return Seeds(
         stone_ids=tuple(s.id for s in stones),
         stone_index=edge_stone[pairs_edge[order]],
