@@ -123,6 +123,9 @@ def _build_progress(console):
                           f"({figures['inventory']} in the inventory)")
         elif what == "inventory" and "not_picked" in figures:
             console.print(f"[{elapsed:6.0f} s] site stone {figures['not_picked']} left on the site: {figures['reason']}")
+        elif what == "taken out":
+            console.print(f"[{elapsed:6.0f} s] took out {figures['stone']} (step {figures['step']}) to widen the socket "
+                          f"beside it, set aside: {figures['placed']} stones in the wall")
         elif what == "finished":
             console.print(f"[{elapsed:6.0f} s] {figures['status']}: {figures['reason']}")
 

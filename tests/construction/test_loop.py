@@ -1,5 +1,6 @@
 """The construction loop: it builds, and a run killed mid-iteration resumes with nothing lost or duplicated."""
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -100,3 +101,49 @@ def test_build_config_round_trips_and_refuses_unknown_settings():
     assert BuildConfig.from_dict(config.to_dict()) == config
     with pytest.raises(Exception, match="unknown build settings"):
         BuildConfig.from_dict({**config.to_dict(), "colour": "red"})
+
+
+def _wall_of(database: Inventory, placed: list, config: BuildConfig) -> int:
+    """A demo build whose wall holds ``placed`` = [(stone, T_world_stone)], at rest as given."""
+    from drystone.planning.scene import Scene
+    from drystone.planning.wall import example_design, wall_design_toml
+    from drystone.twin.records import PlacementRecord
+
+    ground = Scene.flat_ground((-1.0, -1.5), (3.0, 1.5))
+    build_id = database.start_build(name="demo", wall_design_toml=wall_design_toml(example_design("demo")),
+                                    config=config.to_dict(), ground_vertices=ground.ground_vertices,
+                                    ground_faces=ground.ground_faces)
+    records = [PlacementRecord(step=k, iteration=0, stone_id=stone.id, status="refined", T_planned=T, T_executed=T,
+                               T_settled=T, T_refined=T) for k, (stone, T) in enumerate(placed)]
+    database.commit_step(build_id, new_stones=[(stone, "test") for stone, _ in placed], placements=records,
+                         statuses=[(stone.id, "placed", "test") for stone, _ in placed], state={})
+    return build_id
+
+
+def test_take_out_sets_aside_a_stone_nothing_rests_on(tmp_path, make_stone):
+    """Stuck with the top short of the design, the supervisor takes out the small stone lying on
+    the big one, never the big one it rests on (without it the small one falls 20 cm)."""
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+
+    def at(x, z):
+        T = np.eye(4)
+        T[:3, 3] = (x, 0.0, z)
+        return T
+
+    big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
+    small = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
+    config = BuildConfig(**{**TINY, "simulated_scan": False})
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [(big, at(1.0, 0.1)), (small, at(1.0, 0.3))], config)
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        assert loop.take_out_beside_unreached_top()
+        statuses = {row["id"]: row["status"] for row in database.list()}
+        assert statuses == {"b1-000": "placed", "b1-001": "removed"}
+        assert [r.stone_id for r in loop.in_wall()] == ["b1-000"]
+        removed = [e for e in database.events(build_id) if e.kind == "removed"]
+        assert [e.stone_id for e in removed] == ["b1-001"] and removed[0].detail["retired"]
+        # the big stone bears nothing now: it may go too, but no more than max_take_outs in all
+        loop.config = dataclasses.replace(loop.config, max_take_outs=1)
+        assert not loop.take_out_beside_unreached_top()
+        assert [r.status for r in database.placements(build_id)] == ["refined", "removed"]

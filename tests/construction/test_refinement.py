@@ -9,6 +9,7 @@ from drystone.construction.refinement import (
     refine_pose,
     segment_out_known,
 )
+from drystone.errors import InputError
 from drystone.geometry.transforms import (
     make_transform,
     pose_error,
@@ -67,3 +68,18 @@ def test_too_few_points_keep_the_approximate_pose(site, make_stone):
                           config=RefinementConfig())
     assert not refined.ok and "map points" in refined.reason
     np.testing.assert_array_equal(refined.T_world_stone, T)
+
+
+def test_the_same_scan_refines_to_the_same_pose_to_the_last_digit(site, make_stone):
+    """A build must be reproducible: open3d's threads would change the last digits run to run."""
+    stone = make_stone("s", extents_m=(0.6, 0.45, 0.3))
+    T_true = make_transform(rotation_about_axis(np.array([0.0, 0.0, 1.0]), 0.4), [0.2, -0.1, 0.15])
+    points = _scan(site, [(transform_points(T_true, stone.vertices), stone.faces)], T_true[:3, 3], np.random.default_rng(3))
+    T_guess = T_true.copy()
+    T_guess[:3, 3] = [0.25, -0.05, 0.17]
+    poses = [refine_pose(stone, T_guess, points, ground=site[1], rng=np.random.default_rng(5)).T_world_stone for _ in range(4)]
+    for T in poses[1:]:
+        np.testing.assert_array_equal(T, poses[0])
+    assert pose_error(poses[0], T_true)[0] < 0.01
+    with pytest.raises(InputError):
+        RefinementConfig(fine_starts=0)

@@ -234,3 +234,60 @@ def test_packed_stone_fields_interpolate_as_each_field_alone(box):
         expected_value, expected_gradient = field_.sample(points[which == k])
         np.testing.assert_array_equal(value[which == k], expected_value)
         np.testing.assert_array_equal(gradient[which == k], expected_gradient)
+
+
+def test_reverse_rows_are_each_candidates_nearby_rigid_points_against_its_own_field(box):
+    """_reverse_rows against the obvious construction, candidate by candidate: every rigid point
+    within radius + reach of the centroid, within reach of the stone's box and of its surface
+    (its own field, DistanceField.sample), gives the row [(q - c) x g, g] with g = R grad phi."""
+    from scipy.spatial import cKDTree
+
+    from drystone.planning.registration import _PackedFields, _reverse_rows
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    ball = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="ball").stone
+    stones = [box, ball]
+    rng = np.random.default_rng(3)
+    rigid_points = rng.uniform([0.0, -0.6, 0.0], [2.0, 0.6, 0.6], size=(3000, 3))
+    count = 40
+    stone_index = rng.integers(0, 2, count)
+    T = np.array([make_transform(rotation_about_axis(rng.normal(size=3), rng.uniform(0, np.pi)),
+                                 rng.uniform([0.2, -0.4, 0.1], [1.8, 0.4, 0.5])) for _ in range(count)])
+    T[-5:, 2, 3] += 3.0  # far above every rigid point
+    radius = np.array([np.linalg.norm(stones[i].vertices, axis=1).max() for i in stone_index]) * rng.uniform(0.7, 1.0, count)
+    reach = rng.uniform(0.0, 0.15, count)
+    half_extents = np.array([np.abs(s.vertices).max(axis=0) for s in stones])
+    fields = _PackedFields.of([s.distance_field for s in stones])
+    rows, phi, q, bounds = _reverse_rows(cKDTree(rigid_points), rigid_points, fields, half_extents, stone_index, T, radius, reach)
+    assert bounds[0] == 0 and bounds[-1] == len(rows) == len(phi) == len(q) and np.all(np.diff(bounds) >= 0)
+    assert np.diff(bounds).min() == 0 < np.diff(bounds).max()  # some candidates have none, others many
+    for b in range(count):
+        c, R = T[b, :3, 3], T[b, :3, :3]
+        local = (rigid_points - c) @ R
+        expected_phi, gradient = stones[stone_index[b]].distance_field.sample(local)
+        near = ((np.linalg.norm(rigid_points - c, axis=1) <= radius[b] + reach[b])
+                & np.all(np.abs(local) <= half_extents[stone_index[b]] + reach[b], axis=1) & (expected_phi <= reach[b]))
+        g = gradient[near] @ R.T
+        expected_rows = np.concatenate([np.cross(rigid_points[near] - c, g), g], axis=1)
+        got, want = slice(bounds[b], bounds[b + 1]), np.lexsort(rigid_points[near].T)
+        order = np.lexsort(q[got].T)
+        np.testing.assert_array_equal(q[got][order], rigid_points[near][want])
+        np.testing.assert_allclose(phi[got][order], expected_phi[near][want], atol=1e-12)
+        np.testing.assert_allclose(rows[got][order], expected_rows[want], atol=1e-12)
+
+
+def test_one_row_per_voxel_is_the_most_demanding_row_of_each_voxel():
+    from drystone.planning.registration import _one_per_voxel
+
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-0.5, 0.5, size=(400, 3))
+    b = rng.integers(0, 20, 400) * 0.01  # with ties: the first of them in rows is kept
+    rows = rng.choice(400, 300, replace=False)
+    chosen = _one_per_voxel(rows, b, points, 0.1)
+    best = {}
+    for row in rows:
+        cell = tuple(np.floor(points[row] / 0.1).astype(int))
+        if cell not in best or b[row] < b[best[cell]]:
+            best[cell] = row
+    np.testing.assert_array_equal(chosen, [best[cell] for cell in sorted(best)])
+    assert len(_one_per_voxel(rows[:0], b, points, 0.1)) == 0

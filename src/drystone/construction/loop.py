@@ -14,7 +14,10 @@ two differ, and the refinement brings the twin back close to the truth. A superv
 paper's: "6 and about 25 such events") watches the truth: a released stone that moves more than
 ``fell_distance_m`` or turns more than ``settled_badly_deg`` while settling is taken out again,
 as is a stone already in the wall that is knocked that far; stones knocked less far but more than
-``disturbed_m`` are mapped and refined again.
+``disturbed_m`` are mapped and refined again. When the planner finds nothing even with a full
+inventory, the supervisor takes out a stone beside the part of the top still short of the design
+(one nothing rests on), sets it aside and the planner tries again (``max_take_outs``; not in the
+paper: late in a build the sockets left are often narrower than every stone left).
 
 Resumable: every step is one transaction in the twin (`drystone.twin.builds.BuildLog.commit_step`):
 a planner iteration with its chosen placements; a placement with the new truth and twin poses of
@@ -132,6 +135,15 @@ class BuildConfig:
     planned is skipped: the as-built wall differs from the one it was planned on."""
     max_attempts_per_stone: int = 2
     """A stone taken out this many times is retired (status "removed")."""
+    max_take_outs: int = 4
+    """When the planner finds nothing even with a full inventory, the supervisor takes out a wall
+    stone beside the part of the top still short of the design, one nothing rests on, sets it
+    aside and plans again, at most this many times per build (a mason's "take it out and try
+    another"; not in the paper). Late in a build the remaining sockets are often narrower than
+    every stone left (the planner used the flat stones first); taking out the stone beside one
+    widens it. 0: stop instead."""
+    take_out_candidates: int = 4
+    """Wall stones tried (by physics, nearest the unreached top first) for one take-out."""
     complete_within_m: float = 0.2
     """The wall is complete when its top lies within this of the design's top over complete_fraction
     of it (irregular stones leave a ragged top: about half a course of the paper's stones)."""
@@ -168,6 +180,9 @@ class BuildConfig:
             raise InputError(f"finding must be one of {FINDINGS}, got {self.finding!r}")
         if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1:
             raise InputError("max_attempts_per_stone, max_iterations, release_attempts and grasp_attempts must be >= 1")
+        if self.max_take_outs < 0 or self.take_out_candidates < 1:
+            raise InputError(f"max_take_outs must be >= 0 and take_out_candidates >= 1, got {self.max_take_outs}, "
+                             f"{self.take_out_candidates}")
 
     def to_dict(self) -> dict[str, Any]:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -352,6 +367,8 @@ class _Loop:
                 self.top_up(self.config.inventory_max - len(inventory))
                 topped_up_to_max = True
                 continue
+            if self.take_out_beside_unreached_top():
+                continue
             return self.finish("stopped", f"no placement found with {len(inventory)} stones in the inventory: {result.reason}")
 
     def outcome(self, status: str, reason: str) -> BuildOutcome:
@@ -367,18 +384,24 @@ class _Loop:
     def top_reached(self) -> float:
         """Share of the design's top surface (M_b faces facing up) that the structure's top (M~_r of
         the rim step, Eq. 1) reaches within complete_within_m."""
+        reached = self.design_top_reached()
+        return float(np.mean(reached[1])) if reached is not None else 0.0
+
+    def design_top_reached(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(1000, 3) points on the design's top surface and whether the structure's top reaches
+        each within complete_within_m; None before the first stone (or without a top)."""
         if not self.in_wall():
-            return 0.0
+            return None
         rim = find_rim(self.wall, self.twin_scene(), config=self.planner_config.rim)
         if rim.top is None:
-            return 0.0
+            return None
         v, f = self.wall.volume_vertices, self.wall.volume_faces
         normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
         up = normals[:, 2] > 0.7 * np.linalg.norm(normals, axis=1)
         if not up.any():
-            return 0.0
+            return None
         top, _, _ = sample_surface(v, f[up], 1000, rng=np.random.default_rng(0))
-        return float(np.mean(rim.top.height(top[:, :2]) >= top[:, 2] - self.config.complete_within_m))
+        return top, rim.top.height(top[:, :2]) >= top[:, 2] - self.config.complete_within_m
 
     # --- inventory --------------------------------------------------------------------------
     def site_taken(self) -> int:
@@ -481,6 +504,56 @@ class _Loop:
         self.report("planned", iteration=iteration, placements=len(records), reason=result.reason,
                     seconds=sum(result.timings_s.values()))
         return result
+
+    def take_out_beside_unreached_top(self) -> bool:
+        """Take out one wall stone that borders the part of the design's top not yet reached and
+        that nothing rests on, set it aside, and commit; False when none qualifies (or the build's
+        max_take_outs are spent). Candidates are the stones with the most unreached top points
+        within 0.2 m of their horizontal footprint, the higher first on a tie; one qualifies when
+        the wall settles without it (its neighbours free to move) with no stone moving more than
+        disturbed_m."""
+        config = self.config
+        taken = int(self.state.get("taken_out", 0))
+        reached = self.design_top_reached()
+        if taken >= config.max_take_outs or reached is None or reached[1].all():
+            return False
+        unreached = reached[0][~reached[1], :2]
+        wall_records = self.in_wall()
+        ranking = []
+        for r in wall_records:
+            v = transform_points(r.T_settled, self.stones[r.stone_id].low_vertices)
+            centre = v[:, :2].mean(axis=0)
+            radius = float(np.linalg.norm(v[:, :2] - centre, axis=1).max())
+            near = int(np.sum(np.linalg.norm(unreached - centre, axis=1) <= radius + 0.2))
+            if near:
+                ranking.append((-near, -float(v[:, 2].min()), r.step))
+        physics = PhysicsConfig(max_time_s=config.settle_time_s)
+        for minus_count, _, step in sorted(ranking)[:config.take_out_candidates]:
+            record = self.records[step]
+            others = [r for r in wall_records if r.step != step]
+            reach = float(np.linalg.norm(self.stones[record.stone_id].low_vertices, axis=1).max()) + config.settle_reach_m
+            near = [r for r in others if np.linalg.norm(r.T_settled[:3, 3] - record.T_settled[:3, 3])
+                    <= reach + float(np.linalg.norm(self.stones[r.stone_id].low_vertices, axis=1).max())]
+            near_steps = {r.step for r in near}
+            far = [r for r in others if r.step not in near_steps]
+            with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
+                              config=physics) as world:
+                settled = world.settle([self.body(self.stones[r.stone_id], r.T_settled) for r in near])
+            moved = [float(np.linalg.norm(T[:3, 3] - r.T_settled[:3, 3])) for r, T in zip(near, settled.T_world_body_final)]
+            if max(moved, default=0.0) > config.disturbed_m:
+                continue  # something rests on it
+            changed = [dataclasses.replace(r, T_settled=T) for r, T in zip(near, settled.T_world_body_final)]
+            changed.append(dataclasses.replace(record, status="removed", note="taken out to widen the socket beside it"))
+            self.state["taken_out"] = taken + 1
+            self.commit(placements=changed, events=[EventRecord(step=self.step, kind="removed", stone_id=record.stone_id,
+                                                                detail={"retired": True, "reason": "taken out to widen a socket",
+                                                                        "unreached_top_points_near": -minus_count})],
+                        statuses=[(record.stone_id, "removed", f"set aside from build {self.build_id}: taken out to widen a socket")])
+            for r in changed:
+                self.records[r.step] = r
+            self.report("taken out", stone=record.stone_id, step=step, placed=len(self.in_wall()))
+            return True
+        return False
 
     # --- execution --------------------------------------------------------------------------
     def body(self, stone: Stone, T: np.ndarray) -> RigidBody:

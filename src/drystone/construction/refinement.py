@@ -10,7 +10,8 @@ points of a neighbour whose twin pose is a little off do not drag the stone.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,8 +44,14 @@ class RefinementConfig:
     """ICP starts from the approximate pose and from it moved by this along x and y (a 3 x 3 grid):
     a stone that moved further than the first correspondence distance while settling is still found."""
     start_yaws_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)
-    """... and turned by these about the vertical; the start whose first stage fits the most
-    sample points is refined to the end."""
+    """... and turned by these about the vertical."""
+    fine_starts: int = 3
+    """The starts whose first stage fits the most sample points are refined to the end (and the
+    approximate pose itself, always), and the one that fits the most at the last stage is kept.
+    With 1 (the first stage alone choosing) a stone was refined 25 deg wrong in 1 of 3 scans of
+    the demo build's 11th placement (inlier fraction 0.40 at 2 cm against 0.63 at the true pose):
+    at 10 cm a wrong start fits about as many points, and the twin's wrong stone misled the
+    planner into 9 placements that fell."""
     sample_density_per_m2: float = 1500.0
     """Points sampled on the stone mesh for ICP (per m^2 of surface)."""
     min_points: int = 60
@@ -55,6 +62,8 @@ class RefinementConfig:
             raise InputError(f"correspondence_m must be positive distances, got {self.correspondence_m}")
         if self.crop_margin_m < 0 or self.exclude_distance_m < 0 or self.min_points < 3:
             raise InputError("crop_margin_m and exclude_distance_m must be >= 0 and min_points >= 3")
+        if self.fine_starts < 1:
+            raise InputError(f"fine_starts must be >= 1, got {self.fine_starts}")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -95,6 +104,20 @@ def ground_height(ground: HeightField, xy: np.ndarray) -> np.ndarray:
     return ground.height_at(xy)
 
 
+@contextmanager
+def _one_thread(o3d) -> Iterator[None]:
+    """open3d sums ICP's normal equations over its threads in an order that depends on the
+    schedule, so the same refinement differs in the last digits from run to run (up to 7e-16 over
+    8 repeats under load, measured), and the closed loop's chaos grows that into another wall.
+    With one thread it is the same every time (and about 6 % slower: 1.8 s against 1.7 s)."""
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(threads)
+
+
 def refine_pose(
     stone: Stone,
     T_approximate: np.ndarray,
@@ -105,9 +128,16 @@ def refine_pose(
     rng: np.random.Generator,
     config: RefinementConfig = RefinementConfig(),
 ) -> Refinement:
-    """Register ``stone`` to the map near ``T_approximate`` (module docstring)."""
+    """Register ``stone`` to the map near ``T_approximate`` (module docstring); the same inputs
+    give the same pose, to the last digit."""
     import open3d as o3d
 
+    with _one_thread(o3d):
+        return _refine_pose(o3d, stone, T_approximate, map_points, ground=ground, known=known, rng=rng, config=config)
+
+
+def _refine_pose(o3d, stone: Stone, T_approximate: np.ndarray, map_points: np.ndarray, *, ground: HeightField | None,
+                 known: Sequence[PlacedStone], rng: np.random.Generator, config: RefinementConfig) -> Refinement:
     T_approximate = np.asarray(T_approximate, dtype=float)
     points = np.asarray(map_points, dtype=float)
     radius = float(np.linalg.norm(stone.low_vertices, axis=1).max())
@@ -131,7 +161,7 @@ def refine_pose(
             registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=0.5 * distance)),
             registration.ICPConvergenceCriteria(max_iteration=config.iterations_per_stage))
 
-    best = None
+    coarse = []  # (first-stage fitness, is the approximate pose, result)
     steps = (-config.start_offsets_m, 0.0, config.start_offsets_m) if config.start_offsets_m > 0 else (0.0,)
     for yaw in config.start_yaws_deg or (0.0,):
         R = rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.deg2rad(yaw))
@@ -140,15 +170,20 @@ def refine_pose(
                 start = T_approximate.copy()
                 start[:3, :3] = R @ start[:3, :3]
                 start[:3, 3] += np.array([dx, dy, 0.0])
-                coarse = icp(start, config.correspondence_m[0])
-                if best is None or coarse.fitness > best.fitness + 1e-9:
-                    best = coarse
-    result = best
-    T = np.asarray(result.transformation, dtype=float).copy()
-    for distance in config.correspondence_m[1:]:
-        result = icp(T, distance)
-        T = np.asarray(result.transformation, dtype=float).copy()
-    assert result is not None
+                first = icp(start, config.correspondence_m[0])
+                coarse.append((first.fitness, yaw == 0.0 and dx == 0.0 and dy == 0.0, first))
+    order = sorted(range(len(coarse)), key=lambda k: -coarse[k][0])  # stable: grid order on ties
+    chosen = order[:config.fine_starts] + [k for k in order[config.fine_starts:] if coarse[k][1]]
+    result, T = None, None
+    for k in chosen:
+        candidate = coarse[k][2]
+        T_candidate = np.asarray(candidate.transformation, dtype=float).copy()
+        for distance in config.correspondence_m[1:]:
+            candidate = icp(T_candidate, distance)
+            T_candidate = np.asarray(candidate.transformation, dtype=float).copy()
+        if result is None or candidate.fitness > result.fitness + 1e-9:
+            result, T = candidate, T_candidate
+    assert result is not None and T is not None
     if result.fitness <= 0.0:
         return Refinement(T_world_stone=T_approximate, ok=False, points_used=len(points), rmse_m=float("nan"), fitness=0.0,
                           reason="ICP found no correspondences")

@@ -35,9 +35,10 @@ Performance (ARCHITECTURE.md): distances and normals come from grid distance fie
 per planning iteration (`SearchSpace`), never from mesh queries; candidates are registered in
 batches, every array operation vectorised across the batch, so that only the two small
 per-candidate solves (the 6-row NNLS of Eq. 7 and the 6-variable QP of Eq. 8, both tens of
-microseconds in C) run in a Python loop; the constraint rows of a whole batch are built at once,
-and the placed stones' fields are interpolated together (`_PackedFields`, one pass for every
-stone); batches can be spread over processes.
+microseconds in C) run in a Python loop, with the rotation of each candidate's nearby rigid
+points into its frame (`_reverse_rows`); the constraint rows of a whole batch are
+built at once, and the placed stones' fields are interpolated together (`_PackedFields`, one pass
+for every stone); batches can be spread over processes.
 """
 
 from __future__ import annotations
@@ -430,8 +431,8 @@ class _PackedFields:
 
     def sample(self, field_index: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N,) values and (N, 3) gradients of field ``field_index[k]`` at ``points[k]`` (its frame)."""
-        origin, upper, spacing = self.origin[field_index], self.upper[field_index], self.spacing_m[field_index]
-        shape = self.shape[field_index]
+        origin, upper, shape = (np.take(a, field_index, axis=0) for a in (self.origin, self.upper, self.shape))
+        spacing = self.spacing_m[field_index]
         clamped = np.clip(points, origin, upper)
         outside = points - clamped
         outside_distance = np.sqrt(np.einsum("ij,ij->i", outside, outside))
@@ -595,12 +596,19 @@ def _step(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray, row_points
 
 
 def _one_per_voxel(rows: np.ndarray, b: np.ndarray, points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Of ``rows``, the one with the smallest bound b (most demanding) in each voxel of its point."""
+    """Of ``rows``, the one with the smallest bound b (most demanding) in each voxel of its point,
+    in the voxels' (x, y, z) order. The voxel's three indices become one number: sorting on it
+    instead of on the three took a fifth less time (the 4204 calls of 512 demo-wall candidates)."""
+    if len(rows) == 0:
+        return rows
     cells = np.floor(points[rows] / voxel_m).astype(np.int64)
-    order = np.lexsort((b[rows], cells[:, 2], cells[:, 1], cells[:, 0]))
-    sorted_cells = cells[order]
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    order = np.lexsort((b[rows], key))
+    sorted_key = key[order]
     first = np.ones(len(order), dtype=bool)
-    first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+    first[1:] = sorted_key[1:] != sorted_key[:-1]
     return rows[order[first]]
 
 
@@ -645,25 +653,47 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: _PackedFields, half_ex
     phi - g . (a x (q - c) + t) >= 0 is the row [(q - c) x g, g] . x <= phi. For each candidate
     (B poses T of stones ``stone_index``) the points within ``reach_m`` of the stone (those a step
     can reach): rows (K, 6), phi (K,), points (K, 3), candidate b's in [bounds[b], bounds[b + 1])
-    of the (B + 1,) bounds; every stone's field is interpolated in one pass."""
+    of the (B + 1,) bounds; every stone's field is interpolated in one pass.
+
+    A candidate's points stay together in one block, and its rotation is broadcast over the block
+    instead of gathered for every point: the same 3 x 3 products, so the same digits (one (n, 3) x
+    (3, 3) BLAS product would be faster, but BLAS may sum it in another order: OpenBLAS does under
+    valgrind). Rows are gathered with ``np.take`` (three times faster than fancy indexing of (K, 3)
+    rows with numpy 2.4). Together 32 % less time than gathering per point on the calls of 512
+    demo-wall candidates, with the same output to the last digit. Caching each candidate's
+    neighbours across iterations (queried with a margin, filtered to the ball again) saved
+    nothing: the tree query is a sixth of this function, and filtering the cached superset costs
+    as much.
+    """
     c = T[:, :3, 3]
+    R = np.ascontiguousarray(T[:, :3, :3])
     found = tree.query_ball_point(c, radius_m + reach_m, return_sorted=False)
     counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
     index = np.fromiter(itertools.chain.from_iterable(found), dtype=np.int64, count=int(counts.sum()))
     owner = np.repeat(np.arange(len(T)), counts)
-    q = rigid_points[index]
-    R = np.ascontiguousarray(T[:, :3, :3])[owner]  # (contiguous first: gathering 3x3 blocks of 4x4 costs twice as much)
-    local = np.matmul((q - c[owner])[:, None, :], R)[:, 0, :]  # R^T (q - c): the stone's frame
+    offset = np.take(rigid_points, index, axis=0) - np.repeat(c, counts, axis=0)  # q - c
+    local = _per_block(offset, counts, lambda block, b: np.matmul(block[:, None, :], R[b])[:, 0, :])  # R^T (q - c)
     # Only points within reach of the stone's box can reach the stone in one step.
-    inside = np.all(np.abs(local) <= half_extents_m[stone_index[owner]] + reach_m[owner, None], axis=1)
-    q, local, owner, R = q[inside], local[inside], owner[inside], R[inside]
+    limit = np.repeat(half_extents_m[stone_index] + reach_m[:, None], counts, axis=0)
+    keep = np.flatnonzero(np.all(np.abs(local) <= limit, axis=1))
+    index, offset, local, owner = index[keep], np.take(offset, keep, axis=0), np.take(local, keep, axis=0), owner[keep]
     phi, gradient = fields.sample(stone_index[owner], local)
-    near = phi <= reach_m[owner]
-    q, phi, owner = q[near], phi[near], owner[near]
-    g = np.einsum("kij,kj->ki", R[near], gradient[near])
-    rows = np.concatenate([np.cross(q - c[owner], g), g], axis=1)
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=len(T)))])
-    return rows, phi, q, bounds
+    keep = np.flatnonzero(phi <= reach_m[owner])
+    index, offset, phi, owner = index[keep], np.take(offset, keep, axis=0), phi[keep], owner[keep]
+    counts = np.bincount(owner, minlength=len(T))
+    g = _per_block(np.take(gradient, keep, axis=0), counts, lambda block, b: np.einsum("ij,kj->ki", R[b], block))
+    rows = np.concatenate([np.cross(offset, g), g], axis=1)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    return rows, phi, np.take(rigid_points, index, axis=0), bounds
+
+
+def _per_block(values: np.ndarray, counts: np.ndarray, apply: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+    """``apply(block, b)`` on each candidate b's block of (K, 3) ``values`` (counts[b] rows, in order)."""
+    out = np.empty_like(values)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    for b in np.flatnonzero(counts):
+        out[bounds[b]:bounds[b + 1]] = apply(values[bounds[b]:bounds[b + 1]], b)
+    return out
 
 
 def _reverse_penetration(phi: np.ndarray, bounds: np.ndarray) -> np.ndarray:
@@ -735,16 +765,22 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     # Every candidate's constraint rows at once, candidate by candidate (rigid, wall, then the
     # reverse rows, each in point order). Penetrating points must come out (within one step's
     # reach); the wall rows are scaled by psi so that, where the rows contradict, the rigid ones prevail.
-    jr, pr = np.nonzero(rigid_rows)
-    jw, pw = np.nonzero(wall_rows)
+    # Flat (candidate, point) indices and np.take: gathering rows this way is three times faster
+    # than fancy indexing with numpy 2.4 (the same values).
+    width_p = rows.shape[1]
+    fr, fw = np.flatnonzero(rigid_rows), np.flatnonzero(wall_rows)
+    jr, jw = fr // width_p, fw // width_p
     jv = np.repeat(np.arange(len(idx)), np.diff(reverse_bounds))
     owner = np.concatenate([jr, jw, jv])
-    order = np.lexsort((np.repeat([0, 1, 2], [len(jr), len(jw), len(jv)]), owner))
-    A_all = np.concatenate([rows[jr, pr], config.surface_weight * rows[jw, pw], reverse_all])[order]
-    b_all = np.concatenate([np.maximum(-foot.d[jr, pr] - config.clearance_m, -step_m[jr]),
-                            config.surface_weight * np.maximum(config.penetration_allowance_m - foot.d[jw, pw], -step_m[jw]),
+    order = np.argsort(owner, kind="stable")  # by candidate; the concatenation's order within one
+    rows_flat, d_flat = rows.reshape(-1, 6), foot.d.reshape(-1)
+    A_all = np.take(np.concatenate([np.take(rows_flat, fr, axis=0), config.surface_weight * np.take(rows_flat, fw, axis=0),
+                                    reverse_all]), order, axis=0)
+    b_all = np.concatenate([np.maximum(-d_flat[fr] - config.clearance_m, -step_m[jr]),
+                            config.surface_weight * np.maximum(config.penetration_allowance_m - d_flat[fw], -step_m[jw]),
                             np.maximum(phi_all - config.clearance_m, -step_m[jv])])[order]
-    points_all = np.concatenate([foot.p[jr, pr], foot.p[jw, pw], q_all])[order]
+    p_flat = foot.p.reshape(-1, 3)
+    points_all = np.take(np.concatenate([np.take(p_flat, fr, axis=0), np.take(p_flat, fw, axis=0), q_all]), order, axis=0)
     bounds = np.searchsorted(owner[order], np.arange(len(idx) + 1))
     for j, b in enumerate(idx):
         lo, hi = bounds[j], bounds[j + 1]
