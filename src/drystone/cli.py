@@ -84,10 +84,12 @@ def _load_digitize_config(path):
     return load_config(DigitizeConfig, path)
 
 
-DEMO = {"wall": "demo", "stones": 36, "size_range": (0.4, 0.65), "inventory_min": 20, "inventory_max": 24,
+DEMO = {"wall": "demo", "stones": 48, "size_range": (0.4, 0.65), "inventory_min": 20, "inventory_max": 30,
         "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0,
         "grasp_planning": False}
-"""The main job's embedded defaults: a 2 m x 0.8 m wall from 36 site stones, in under 10 minutes on 2 cores.
+"""The main job's embedded defaults: a 2 m x 0.8 m wall from 48 site stones, in about 10 minutes on 2 cores
+(quiet: seed 0 complete in 9.7 min, seed 1 in 10.6 min; with 36 site stones and 24 at most in the
+inventory seed 0 stopped at 5.6 min, the stones left too round for the sockets left).
 It picks with the stand-in grasp: with planned grasps (``drystone build --wall demo``) a third of the
 site stones get no valid grasp on their perceived segment and most wall placements no pick-and-place
 plan yet, so the demo wall would stay a few stones high (README, "What works today")."""
@@ -95,6 +97,7 @@ plan yet, so the demo wall would stay a few stones high (README, "What works tod
 
 def _build_progress(console):
     """A ``progress(what, figures)`` callback for the construction loop: one status line per event."""
+    import math
     import time
 
     start = time.perf_counter()
@@ -113,8 +116,9 @@ def _build_progress(console):
             reached, target = figures["fraction"], figures["target"]
             # linear in the share reached; not before a tenth of it (a sliver of the top extrapolates to days)
             eta = f", ETA ~{elapsed * (target - reached) / reached / 60:.0f} min" if 0.1 * target <= reached < target else ""
+            # rounded down: 79.96 % must not read as the 80 % that completes the wall
             console.print(f"[{elapsed:6.0f} s] {figures['placed']} stones in the wall; its top reaches the design's over "
-                          f"{100 * reached:.0f} % of it (complete at {100 * target:.0f} %){eta}")
+                          f"{math.floor(100 * reached)} % of it (complete at {100 * target:.0f} %){eta}")
         elif what == "planned":
             console.print(f"[{elapsed:6.0f} s] planner iteration {figures['iteration']}: {figures['placements']} placements "
                           f"in {figures['seconds']:.0f} s" + (f" ({figures['reason']})" if figures["reason"] else ""))
@@ -664,11 +668,11 @@ def build_parser() -> argparse.ArgumentParser:
                            help="meshes of real stones to lie on the site instead of generated ones")
             p.add_argument("--units", default=None, help="units of the imported meshes (m, cm, mm, ...)")
             p.add_argument("--scale", type=float, default=1.0, help="scale of the imported meshes (e.g. 5 for hand-sized scans)")
-        p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 36)")
+        p.add_argument("--stones", type=int, default=None, help="generated stones on the site (default 60; demo 48)")
         p.add_argument("--size-range", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                        help="range of the stones' intermediate axis, metres (default 0.4 1.0; demo 0.4 0.65)")
         p.add_argument("--inventory-min", type=int, default=None, help="inventory topped up to this before each iteration (20)")
-        p.add_argument("--inventory-max", type=int, default=None, help="and to this when the planner finds nothing (40)")
+        p.add_argument("--inventory-max", type=int, default=None, help="and to this when the planner finds nothing (40; demo 30)")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--seeds", type=int, default=None, help="planner seeds per iteration (default 20000; demo 3000)")
         p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")

@@ -142,8 +142,10 @@ class BuildConfig:
     another"; not in the paper). Late in a build the remaining sockets are often narrower than
     every stone left (the planner used the flat stones first); taking out the stone beside one
     widens it. 0: stop instead."""
-    take_out_candidates: int = 4
-    """Wall stones tried (by physics, nearest the unreached top first) for one take-out."""
+    take_out_candidates: int = 16
+    """Wall stones tried (by physics, nearest the unreached top first) for one take-out. In the
+    demo's stopped walls the 4 nearest were all load-bearing (a neighbour moved 0.1-0.8 m without
+    them) and 4 of 15 were free."""
     complete_within_m: float = 0.2
     """The wall is complete when its top lies within this of the design's top over complete_fraction
     of it (irregular stones leave a ragged top: about half a course of the paper's stones)."""

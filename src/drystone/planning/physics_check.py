@@ -260,11 +260,13 @@ class RobustnessConfig:
     iterations, 17 stones, none taken out, every stone at rest at the end, void ratio 0.432,
     smallest safety factors 3.16 sliding and 8.74 overturning, the middle-third rule met (it
     checked 159 placements and rejected 41). But not every time: the loop is chaotic (a
-    different choice early on changes the wall; one and two workers differ in the last digits and
-    so in the wall). Of seven runs with these settings (seeds 0 and 1, 36 or 50 site stones, one
-    or two workers, two with SeedingConfig.spread_over_frames) three completed and four stopped
-    with the top over 51-78 % of the design when every remaining choice was fragile
-    (`drystone run` as shipped, quiet, two workers: 15 stones, 51 %).
+    different choice early on changes the wall; the refinement's open3d threads made runs differ
+    in the last digits, now one thread). Of seven runs with these settings (seeds 0 and 1, 36 or
+    50 site stones, one or two workers, two with SeedingConfig.spread_over_frames) three completed
+    and four stopped with the top over 51-78 % of the design when every remaining choice was
+    fragile (the demo as then shipped, 36 site stones, quiet, two workers: 15 stones, 51 %). With
+    the loop's take-out and 48 site stones (the demo now) both quiet runs completed (seeds 0 and
+    1), but 2 and 8 of their placements that passed this check fell when executed.
 
     Cost: releases x the checked placements, up to a few hundred drops per planner iteration late
     in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded)."""
