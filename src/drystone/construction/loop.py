@@ -79,7 +79,7 @@ from drystone.planning.wall import (
 )
 from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
 from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
-from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody
+from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody, SettleResult
 from drystone.sim.stones import StoneGeneratorConfig
 from drystone.stones.record import Stone
 from drystone.twin.database import Inventory
@@ -529,18 +529,10 @@ class _Loop:
             near = int(np.sum(np.linalg.norm(unreached - centre, axis=1) <= radius + 0.2))
             if near:
                 ranking.append((-near, -float(v[:, 2].min()), r.step))
-        physics = PhysicsConfig(max_time_s=config.settle_time_s)
         for minus_count, _, step in sorted(ranking)[:config.take_out_candidates]:
             record = self.records[step]
             others = [r for r in wall_records if r.step != step]
-            reach = float(np.linalg.norm(self.stones[record.stone_id].low_vertices, axis=1).max()) + config.settle_reach_m
-            near = [r for r in others if np.linalg.norm(r.T_settled[:3, 3] - record.T_settled[:3, 3])
-                    <= reach + float(np.linalg.norm(self.stones[r.stone_id].low_vertices, axis=1).max())]
-            near_steps = {r.step for r in near}
-            far = [r for r in others if r.step not in near_steps]
-            with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
-                              config=physics) as world:
-                settled = world.settle([self.body(self.stones[r.stone_id], r.T_settled) for r in near])
+            near, _, settled = self.settle_around(self.stones[record.stone_id], record.T_settled, others, released=False)
             moved = [float(np.linalg.norm(T[:3, 3] - r.T_settled[:3, 3])) for r, T in zip(near, settled.T_world_body_final)]
             if max(moved, default=0.0) > config.disturbed_m:
                 continue  # something rests on it
@@ -558,6 +550,22 @@ class _Loop:
         return False
 
     # --- execution --------------------------------------------------------------------------
+    def settle_around(self, stone: Stone, T: np.ndarray, wall_records: list[PlacementRecord], *,
+                      released: bool) -> tuple[list[PlacementRecord], list[PlacementRecord], SettleResult]:
+        """Settle the wall around ``stone`` at pose ``T``: the wall stones within settle_reach_m of
+        its bounding sphere move (and the stone itself last, when ``released``); the rest of the
+        wall is held (it was at rest, and soft contacts would make it creep). Returns the moving
+        records, the held ones and the result (final poses in that order)."""
+        reach = float(np.linalg.norm(stone.low_vertices, axis=1).max()) + self.config.settle_reach_m
+        near = [r for r in wall_records if np.linalg.norm(r.T_settled[:3, 3] - T[:3, 3])
+                <= reach + float(np.linalg.norm(self.stones[r.stone_id].low_vertices, axis=1).max())]
+        near_steps = {r.step for r in near}
+        far = [r for r in wall_records if r.step not in near_steps]
+        moving = [self.body(self.stones[r.stone_id], r.T_settled) for r in near] + ([self.body(stone, T)] if released else [])
+        with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
+                          config=PhysicsConfig(max_time_s=self.config.settle_time_s)) as world:
+            return near, far, world.settle(moving)
+
     def body(self, stone: Stone, T: np.ndarray) -> RigidBody:
         return RigidBody.from_stone(stone, T, convex_parts=self.parts(stone))
 
@@ -634,16 +642,7 @@ class _Loop:
             if lift <= config.release_lift_m:
                 break
         lift, T_release = min(tries, key=lambda t: t[0])
-        # The stones near the new one move with it; the rest of the wall is held (it was at rest).
-        reach = float(np.linalg.norm(stone.low_vertices, axis=1).max()) + config.settle_reach_m
-        near = [r for r in wall_records if np.linalg.norm(r.T_settled[:3, 3] - T_release[:3, 3])
-                <= reach + float(np.linalg.norm(self.stones[r.stone_id].low_vertices, axis=1).max())]
-        near_steps = {r.step for r in near}
-        far = [r for r in wall_records if r.step not in near_steps]
-        physics = PhysicsConfig(max_time_s=config.settle_time_s)
-        with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
-                          config=physics) as world:
-            settled = world.settle([self.body(self.stones[r.stone_id], r.T_settled) for r in near] + [self.body(stone, T_release)])
+        near, far, settled = self.settle_around(stone, T_release, wall_records, released=True)
         truth = {r.step: r.T_settled for r in far}
         truth.update({r.step: T for r, T in zip(near, settled.T_world_body_final[:-1])})
         T_new = settled.T_world_body_final[-1]
