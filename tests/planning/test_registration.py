@@ -291,3 +291,14 @@ def test_one_row_per_voxel_is_the_most_demanding_row_of_each_voxel():
             best[cell] = row
     np.testing.assert_array_equal(chosen, [best[cell] for cell in sorted(best)])
     assert len(_one_per_voxel(rows[:0], b, points, 0.1)) == 0
+
+
+def test_cross_into_gives_np_cross_digits():
+    from drystone.planning.registration import _cross_into
+
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(4, 50, 3)) * 10.0, rng.normal(size=(4, 50, 3))
+    out = np.full((4, 50, 6), np.nan)
+    _cross_into(a, b, out)
+    np.testing.assert_array_equal(out[..., :3], np.cross(a, b))
+    assert np.isnan(out[..., 3:]).all()  # the rest untouched

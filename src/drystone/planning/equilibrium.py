@@ -376,12 +376,14 @@ def _balance(wrench: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray,
     """NNLS of Eq. 7 on (H, K, 6) pyramid-edge wrenches (units m g, m g L): edge loads lambda,
     the residual wrench, ok, reason and omega (module docstring)."""
     A = np.ascontiguousarray(wrench.reshape(-1, 6).T)
-    b = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # contacts must carry the weight (units of m g)
-    lam = _nonnegative_least_squares(A, b)
+    lam = _nonnegative_least_squares(A, _WEIGHT)
 
-    residual = A @ lam - b  # net wrench on the stone, units m g and m g L
-    force_fraction = float(np.linalg.norm(residual[:3]))
-    torque_fraction = float(np.linalg.norm(residual[3:]))
+    residual = A @ lam - _WEIGHT  # net wrench on the stone, units m g and m g L
+    # |.| as np.linalg.norm computes it (sqrt of the dot product: the same digits), without its
+    # overhead: this runs once per candidate and TICR iteration.
+    force, torque = residual[:3], residual[3:]
+    force_fraction = math.sqrt(force.dot(force))
+    torque_fraction = math.sqrt(torque.dot(torque))
     force_ok = force_fraction <= config.force_tolerance
     torque_ok = torque_fraction <= config.torque_tolerance
     ok = force_ok and torque_ok
@@ -396,6 +398,11 @@ def _balance(wrench: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray,
         axis_length = float(np.hypot(axis[0], axis[1]))
         axis = axis / axis_length if axis_length > 1e-6 * force_fraction else np.zeros(3)  # vertical: no axis
     return lam, residual, ok, reason, axis
+
+
+_WEIGHT = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+_WEIGHT.setflags(write=False)
+"""The wrench the contacts must balance: the weight, in units of m g (a read-only constant)."""
 
 
 def _nonnegative_least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:

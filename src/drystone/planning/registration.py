@@ -38,7 +38,8 @@ per-candidate solves (the 6-row NNLS of Eq. 7 and the 6-variable QP of Eq. 8, bo
 microseconds in C) run in a Python loop, with the rotation of each candidate's nearby rigid
 points into its frame (`_reverse_rows`); the constraint rows of a whole batch are
 built at once, and the placed stones' fields are interpolated together (`_PackedFields`, one pass
-for every stone); batches can be spread over processes.
+for every stone); batches can be spread over processes, which keep the memory they free
+(`_retain_freed_memory`: page faults on fresh temporaries took about 5 % of the CPU time).
 """
 
 from __future__ import annotations
@@ -433,7 +434,7 @@ class _PackedFields:
         """(N,) values and (N, 3) gradients of field ``field_index[k]`` at ``points[k]`` (its frame)."""
         origin, upper, shape = (np.take(a, field_index, axis=0) for a in (self.origin, self.upper, self.shape))
         spacing = self.spacing_m[field_index]
-        clamped = np.clip(points, origin, upper)
+        clamped = np.minimum(np.maximum(points, origin), upper)  # np.clip, without its overhead
         outside = points - clamped
         outside_distance = np.sqrt(np.einsum("ij,ij->i", outside, outside))
         far = outside_distance > 0
@@ -447,7 +448,7 @@ class _PackedFields:
         if far.any():
             value = value + outside_distance
             gradient[far] = outside[far] / outside_distance[far, None]
-        return value.astype(float), gradient
+        return value.astype(float, copy=False), gradient
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -562,30 +563,33 @@ def _step(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray, row_points
     Most rows are far from active; they are added only once a solution violates them
     (constraint generation), starting from the rows with the least slack."""
     upper = np.array([config.max_step_rad] * 3 + [step_m] * 3)
+    lower = -upper
     reduce = None
     if axis is not None:
-        # Rotation only about omega, by at least phi: x = (s omega, t) with phi <= s.
+        # Rotation only about omega, by at least phi: x = (s omega, t) with phi <= s. The reduced
+        # objective and bounds are the same in every round: made once.
         reduce = np.zeros((6, 4))
         reduce[:3, 0] = axis
         reduce[3:, 1:] = np.eye(3)
+        H_reduced, f_reduced = reduce.T @ H @ reduce, reduce.T @ f
+        lower_reduced = np.array([min(phi, config.max_step_rad)] + [-step_m] * 3)
+        upper_reduced = np.array([config.max_step_rad] + [step_m] * 3)
     taken = b <= _INITIAL_SLACK_M
     rows = np.flatnonzero(taken)
     for _ in range(_CONSTRAINT_ROUNDS):
         if reduce is not None:
-            x, feasible = _qp(reduce.T @ H @ reduce, reduce.T @ f, A[rows] @ reduce, b[rows],
-                              np.array([min(phi, config.max_step_rad)] + [-step_m] * 3),
-                              np.array([config.max_step_rad] + [step_m] * 3), soft=False)
+            x, feasible = _qp(H_reduced, f_reduced, A[rows] @ reduce, b[rows], lower_reduced, upper_reduced, soft=False)
             if feasible:
                 x = reduce @ x
             else:
                 reduce = None  # give up the forced rotation, keep the rows found so far
         if reduce is None:
-            x, feasible = _qp(H, f, A[rows], b[rows], -upper, upper, soft=False)
+            x, feasible = _qp(H, f, A[rows], b[rows], lower, upper, soft=False)
             if not feasible:
                 # The rows contradict: least violation (soft rows), on one row per voxel (the
                 # one demanding most), which keeps the soft problem small.
                 soft_rows = _one_per_voxel(rows, b, row_points, _SOFT_VOXEL_M)
-                x, _ = _qp(H, f, A[soft_rows], b[soft_rows], -upper, upper, soft=True)
+                x, _ = _qp(H, f, A[soft_rows], b[soft_rows], lower, upper, soft=True)
                 return np.zeros(6) if x is None else x
         violated = (A @ x - b > _ROW_TOLERANCE_M) & ~taken
         if not violated.any():
@@ -675,16 +679,32 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: _PackedFields, half_ex
     local = _per_block(offset, counts, lambda block, b: np.matmul(block[:, None, :], R[b])[:, 0, :])  # R^T (q - c)
     # Only points within reach of the stone's box can reach the stone in one step.
     limit = np.repeat(half_extents_m[stone_index] + reach_m[:, None], counts, axis=0)
-    keep = np.flatnonzero(np.all(np.abs(local) <= limit, axis=1))
+    inside = np.abs(local) <= limit
+    keep = np.flatnonzero(inside[:, 0] & inside[:, 1] & inside[:, 2])  # np.all(axis=1) is slower
     index, offset, local, owner = index[keep], np.take(offset, keep, axis=0), np.take(local, keep, axis=0), owner[keep]
     phi, gradient = fields.sample(stone_index[owner], local)
     keep = np.flatnonzero(phi <= reach_m[owner])
     index, offset, phi, owner = index[keep], np.take(offset, keep, axis=0), phi[keep], owner[keep]
     counts = np.bincount(owner, minlength=len(T))
     g = _per_block(np.take(gradient, keep, axis=0), counts, lambda block, b: np.einsum("ij,kj->ki", R[b], block))
-    rows = np.concatenate([np.cross(offset, g), g], axis=1)
+    rows = np.empty((len(g), 6))
+    _cross_into(offset, g, rows)
+    rows[:, 3:] = g
     bounds = np.concatenate([[0], np.cumsum(counts)])
     return rows, phi, np.take(rigid_points, index, axis=0), bounds
+
+
+def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """out[..., :3] = a x b for (..., 3) arrays: np.cross's products and differences, in its order
+    (the same digits), written in place instead of through its copies and a concatenation."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.multiply(a1, b2, out=out[..., 0])
+    out[..., 0] -= a2 * b1
+    np.multiply(a2, b0, out=out[..., 1])
+    out[..., 1] -= a0 * b2
+    np.multiply(a0, b1, out=out[..., 2])
+    out[..., 2] -= a1 * b0
 
 
 def _per_block(values: np.ndarray, counts: np.ndarray, apply: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
@@ -734,7 +754,9 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     reach = step_m + config.max_step_rad * radius[idx]
     foot = _foot_points(T[idx], points, normals, valid, space, config)
     c = T[idx, :3, 3]
-    rows = np.concatenate([np.cross(foot.p - c[:, None, :], foot.n_q), foot.n_q], axis=2)  # d(residual)/d(a, t), Eq. 9
+    rows = np.empty(foot.p.shape[:2] + (6,))  # d(residual)/d(a, t), Eq. 9: [(p - c) x n_q, n_q]
+    _cross_into(foot.p - c[:, None, :], foot.n_q, rows)
+    rows[..., 3:] = foot.n_q
     if ticr:
         weights = np.where(foot.on_rigid, config.rigid_weight, config.surface_weight) * foot.matched
     else:
@@ -801,6 +823,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     """
     from scipy.spatial import cKDTree
 
+    _retain_freed_memory()
     stone_index, T0 = job
     batch = len(T0)
     width = inventory.points.shape[1]
@@ -919,6 +942,48 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             for key, value in again.items():
                 final[key][swap] = value
     return dict(T_world_stone=T, converged=converged, iterations=iterations, stop_reason=reason, **final)
+
+
+_RETAINED_HEAP_BYTES = 256 << 20
+"""glibc malloc: freed memory up to this much stays with the process (M_TRIM_THRESHOLD)."""
+_HEAP_PAD_BYTES = 64 << 20
+"""glibc malloc: the heap grows by at least this much at a time (M_TOP_PAD)."""
+_MMAP_THRESHOLD_BYTES = 32 << 20
+"""glibc malloc: only allocations above this are their own memory maps (M_MMAP_THRESHOLD)."""
+_heap_tuned = False
+
+
+def _retain_freed_memory() -> None:
+    """Keep freed memory in the process instead of returning it to the system (glibc ``mallopt``;
+    elsewhere nothing), once per process.
+
+    An iteration of a batch makes hundreds of temporaries of 0.1-10 MB (the batch's sample points:
+    distances, gradients, constraint rows). glibc returns a freed block at the top of its heap to
+    the system once more than 128 kB (adaptively a few MB) is free there, and serves blocks above
+    its map threshold by mmap, so most temporaries come back as fresh pages, each a page fault on
+    first touch (about 2 us of CPU here, a virtual machine): 2,000 faults per trilinear
+    interpolation of 40,000 points, 3,600 per search-space query. With 256 MB kept, 64 MB heap
+    growth and maps only above 32 MB (glibc's largest threshold), registering 512 seeds (keep 1/4)
+    makes 24,000 instead of 110,000 faults and spends 0.05 s instead of 0.24 s in the kernel, about
+    5 % of its CPU time. Digits are unchanged (allocation only). The memory stays with the process
+    (at most the registration's own peak, a few hundred MB), so this is done in the processes that
+    register (``_register_chunk``), not at import.
+    """
+    global _heap_tuned
+    if _heap_tuned:
+        return
+    _heap_tuned = True
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):  # not glibc (macOS, Windows): its allocator is left as it is
+        return
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    mallopt(M_TRIM_THRESHOLD, _RETAINED_HEAP_BYTES)
+    mallopt(M_TOP_PAD, _HEAP_PAD_BYTES)
+    mallopt(M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)
 
 
 def _final_state(T: np.ndarray, stone_index: np.ndarray, points: np.ndarray, valid: np.ndarray, radius: np.ndarray,
