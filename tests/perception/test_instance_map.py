@@ -182,7 +182,8 @@ def test_a_stone_seen_from_two_poses_keeps_one_instance_id(tmp_path):
               _frame(mesh, owner, np.array([-1.0, -3.0, 2.2]), np.array([-0.3, -3.0, 3.0]), target, rng)]
     instance_map = perceive(frames, None, config=InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05)))
     instances = instance_map.instances()
-    assert [len(report.seconds) for report in instance_map.reports] == [8, 8]
+    steps = {"integrate", "project", "visibility", "associate", "vote", "reproject", "diffuse", "segment", "total"}
+    assert [set(report.seconds) for report in instance_map.reports] == [steps, steps]
     assert len(instances) == 2  # two stones, two ids, however many views
     points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
     truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
@@ -263,3 +264,46 @@ def test_an_image_without_masks_votes_background_and_bad_masks_are_refused():
         instance_map.update(frame, Segmentation(masks=np.zeros((1, 60, 80), dtype=bool), scores=np.ones(1)))
     with pytest.raises(InputError, match="project must be"):
         InstanceMapConfig(project="all")
+
+
+def test_returns_that_arrive_after_the_image_that_shows_their_stone_are_labelled_by_it():
+    from drystone.sim.site_views import SiteFrame
+
+    rng = np.random.default_rng(4)
+    mesh, owner, _ = _scene()
+    camera, lidar = np.array([3.0, -1.0, 2.0]), np.array([3.0, -0.2, 2.8])
+    stones = _frame(mesh, owner, camera, lidar, np.array([0.0, 0.4, 0.3]), rng)
+    elsewhere = _frame(mesh, owner, camera, lidar, np.array([3.0, -4.0, 0.0]), rng)  # bare ground, no stone in view
+    assert not np.any(elsewhere.image.instance >= 0) and not np.any(elsewhere.sweeps[0].truth_instance >= 0)
+    # The image showing the stones comes first, with a sweep of bare ground; their returns come with the next
+    # image, which looks away from them.
+    frames = [SiteFrame(image=stones.image, T_world_camera=stones.T_world_camera, sweeps=elsewhere.sweeps),
+              SiteFrame(image=elsewhere.image, T_world_camera=elsewhere.T_world_camera, sweeps=stones.sweeps)]
+    assert perceive(frames, None, config=InstanceMapConfig(reproject_frames=0)).instances() == []
+    instance_map = perceive(frames, None)
+    instances = instance_map.instances()
+    assert len(instances) == 2
+    points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
+    truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
+    voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
+    owners = set()
+    for instance in instances:
+        assert [o.frame_index for o in instance.observations] == [0]
+        stone_truth = voxel_truth[instance_map.voxel_labels == instance.id]
+        stone = int(np.bincount(stone_truth[stone_truth >= 0]).argmax())
+        assert np.mean(stone_truth == stone) > 0.8
+        owners.add(stone)
+    assert owners == {0, 1}
+
+
+def test_adding_label_columns_keeps_the_votes_and_does_not_reallocate_within_capacity():
+    voxel_map = VoxelMap(MappingConfig(voxel_size_m=0.1))
+    voxel_map.add_points(np.array([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05]]), np.zeros(3))
+    voxel_map.ensure_labels(3)
+    voxel_map.votes[:, 2] = [1.0, 2.0]
+    width = voxel_map._votes.shape[1]
+    for count in range(4, width + 1):
+        voxel_map.ensure_labels(count)
+    assert voxel_map.label_count == width and voxel_map._votes.shape[1] == width
+    np.testing.assert_array_equal(voxel_map.votes[:, 2], [1.0, 2.0])
+    assert not voxel_map.votes[:, 3:].any()

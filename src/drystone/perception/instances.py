@@ -18,7 +18,13 @@ Paper, "Mapping and segmentation" (Fig. 6, C to F), one update per camera image:
    instance that this view sees) and needs a minimum IoU; remaining segments start new instances;
 6. every visible return votes, weighted by its mask's score, for its instance in its voxel
    (returns in no mask vote for background, returns on a mask's outline do not vote);
-7. graph-based label diffusion regularises the voxel labels (``perception.diffusion``).
+7. the returns in voxels new to the map are also projected into the last few images (our
+   extension, ``InstanceMapConfig.reproject_frames``): they pass the same visibility tests from
+   those cameras and vote, at a lower weight, by those images' masks, for the instance each mask
+   was given (a mask that had too few returns then is associated or starts an instance now).
+   On the simulated site the camera often sees a stone from one pose and the arm LiDAR returns
+   from it only at the next one, and without this those returns meet only small masks or none;
+8. graph-based label diffusion regularises the voxel labels (``perception.diffusion``).
 
 The result per instance (``StoneInstance``): its points, voxels, confidence and the history of its
 observations, the input of grasp planning. Figures (AP50, recall, time per frame, with and without
@@ -111,6 +117,28 @@ class InstanceMapConfig:
     them (the rest of the terrain keeps its state, which saves the cost of large maps)."""
     min_instance_voxels: int = 5
     """Instances holding fewer voxels are not reported by ``instances()``."""
+    reproject_frames: int = 5
+    """How many earlier images the map keeps (masks, pose, the instance each mask was given) to
+    label the voxels that later sweeps add: the returns of each update that fall in voxels new to
+    the map are also projected into these images, pass the same visibility tests from their
+    cameras and vote by their masks (a mask whose segment was too small then may start or join
+    an instance now). Our extension: on simulated piles the camera sees many stones one or two
+    poses before the LiDARs return from them, and those returns met no mask that showed the
+    stone large. 0: each image labels only what the map holds when it is taken (the paper).
+    Measured (truth masks, 4 held-out piles, 6 views): AP50 (> 30 % visible) 0.74 with 0, 0.81
+    with 5 (2: 0.76)."""
+    reproject_weight: float = 0.5
+    """Weight of those late votes relative to the votes of the image being integrated: the new
+    returns are mostly ones the earlier camera could not see (the far sides, the ground behind
+    the stones), so its visibility tests let a larger share of wrong ones through (with truth
+    masks, 50-85 % of the late returns voting in a mask lie on that mask's stone, 83-93 % of the
+    current image's). Measured (oracle, 4 piles, 6 views): 0.25, 0.5, 1.0 give AP50 (> 30 %
+    visible) 0.80, 0.81, 0.79."""
+    reproject_hpr: bool = False
+    """Also run hidden point removal for the earlier images (over the map's points in their
+    view). Off by default: the machine's body and the z-buffer test the late returns there;
+    measured, HPR as well gave AP50 (> 30 % visible) 0.79 against 0.79 without, at 1.5x the
+    cost."""
 
     def __post_init__(self) -> None:
         if self.project not in ("sweeps", "map"):
@@ -121,8 +149,28 @@ class InstanceMapConfig:
             raise InputError("min_segment_points, min_segment_voxels and min_instance_voxels must be >= 1")
         if not 0.0 < self.min_match_iou <= 1.0:
             raise InputError(f"min_match_iou must be in (0, 1], got {self.min_match_iou}")
-        if not self.background_vote >= 0 or self.dilation_rings < 0 or self.boundary_ignore_px < 0:
-            raise InputError("background_vote, dilation_rings and boundary_ignore_px must be >= 0")
+        if not self.reproject_weight >= 0:
+            raise InputError(f"reproject_weight must be >= 0, got {self.reproject_weight}")
+        if not self.background_vote >= 0 or self.dilation_rings < 0 or self.boundary_ignore_px < 0 or self.reproject_frames < 0:
+            raise InputError("background_vote, dilation_rings, boundary_ignore_px and reproject_frames must be >= 0")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class _View:
+    """One image as the map keeps it: its masks as a label image, and the instance each mask
+    was given (-1 while its segment was too small: returns that arrive later may still start one)."""
+
+    frame_index: int
+    intrinsics: object
+    T_world_camera: np.ndarray
+    self_boxes: tuple
+    label_image: np.ndarray
+    """(H, W) int32 mask index per pixel, -1 none."""
+    band: np.ndarray | None
+    """(H, W) bool the pixels near a mask outline (no votes), None when not used."""
+    scores: np.ndarray
+    instance_of_mask: np.ndarray
+    """(K,) int64, filled in as segments are associated."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -179,7 +227,8 @@ class FrameReport:
     matched: int
     created: int
     seconds: dict[str, float]
-    """Time per step: integrate, project, visibility, associate, vote, diffuse, total."""
+    """Time per step: integrate, project, visibility, associate, vote, reproject (the new voxels in
+    the kept earlier images), diffuse, total."""
 
 
 class InstanceMap:
@@ -192,13 +241,15 @@ class InstanceMap:
         self._next_id = 1
         self._labels = np.zeros(0, dtype=np.int64)
         self._confidence = np.zeros(0)
+        self._kept: list[_View] = []
         self.reports: list[FrameReport] = []
 
     # ----- the update --------------------------------------------------------------------
     def update(self, frame, segmentation, *, frame_index: int | None = None) -> FrameReport:
         """Integrate ``frame.sweeps``, project them into ``frame.image`` with the believed
         ``frame.T_world_camera``, segment them by ``segmentation`` (masks at the image's
-        resolution), associate, vote and diffuse (module docstring)."""
+        resolution), associate, vote, label the new voxels in the kept earlier images, and diffuse
+        (module docstring)."""
         frame_index = len(self.reports) if frame_index is None else int(frame_index)
         seconds: dict[str, float] = {}
         start = clock = time.perf_counter()
@@ -217,6 +268,7 @@ class InstanceMap:
             raise InputError(f"segmentation masks must be (K, {intrinsics.height}, {intrinsics.width}), got {masks.shape}")
 
         vmap = self.voxel_map
+        born_from = vmap.sweeps_integrated
         integrated = [vmap.integrate(sweep) for sweep in frame.sweeps]
         new_points = sum(len(s.points_world) for s in integrated)
         if self.config.project == "map":
@@ -228,42 +280,106 @@ class InstanceMap:
             points, slots = points[known], slots[known]
         lap("integrate")
 
+        # Masks do not overlap in a Segmentation; should they, the higher score wins.
+        label_image = np.full(masks.shape[1:], -1, dtype=np.int32)
+        for k in np.argsort(scores, kind="stable"):
+            label_image[masks[k]] = k
+        band = boundary_band(label_image, self.config.boundary_ignore_px) if self.config.boundary_ignore_px else None
+        view = _View(frame_index=frame_index, intrinsics=intrinsics, T_world_camera=T_world_camera,
+                     self_boxes=tuple(frame.sweeps[-1].self_boxes) if frame.sweeps else (), label_image=label_image,
+                     band=band, scores=scores, instance_of_mask=np.full(len(masks), -1, dtype=np.int64))
         uv, depth = project(intrinsics, T_world_camera, points)
         row, col, inside = pixel_indices(intrinsics, uv, depth)
         lap("project")
-
-        visible = inside.copy()
-        if self.config.machine_occlusion and frame.sweeps and len(frame.sweeps[-1].self_boxes) and inside.any():
-            visible[inside] = ~hidden_by_boxes(points[inside], T_world_camera[:3, 3], frame.sweeps[-1].self_boxes,
-                                               margin_m=self.config.machine_occlusion_margin_m)
-        if self.config.hidden_point_removal and visible.any():
-            visible[visible] = hidden_point_removal(points[visible], T_world_camera[:3, 3], kernel=self.config.hpr_kernel,
-                                                   parameter=self.config.hpr_parameter, cell_m=self.config.hpr_cell_m)
-        if self.config.zbuffer_occlusion and visible.any():
-            in_view = np.unique(slots[inside])
-            zbuffer = splat_depth_image(intrinsics, T_world_camera, vmap.means[in_view], vmap.config.voxel_size_m)
-            visible[visible] = depth[visible] <= zbuffer[row[visible], col[visible]] + self.config.zbuffer_tolerance_m
+        visible = self._visible(view, points, depth, row, col, inside, hpr=self.config.hidden_point_removal)
         lap("visibility")
 
-        # Masks do not overlap in a Segmentation; should they, the higher score wins.
-        label_image = np.full(masks.shape[1:], -1, dtype=np.int64)
-        for k in np.argsort(scores, kind="stable"):
-            label_image[masks[k]] = k
-        mask_of_point = np.full(len(points), -1, dtype=np.int64)
-        mask_of_point[visible] = label_image[row[visible], col[visible]]
-        uncertain = np.zeros(len(points), dtype=bool)
-        if self.config.boundary_ignore_px:
-            band = boundary_band(label_image, self.config.boundary_ignore_px)
-            uncertain[visible] = band[row[visible], col[visible]]
-
         current = self._current_labels()
-        visible_voxels = np.unique(slots[visible])
-        segments = self._segments(mask_of_point, slots, len(masks))
-        assignment, ious = self._associate(segments, current, visible_voxels)
+        votes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        n_segments, matched, created = self._label_view(view, points[visible], slots[visible], row[visible], col[visible],
+                                                        current, votes)
         lap("associate")
+        self._cast_votes(votes)
+        lap("vote")
 
+        # The new voxels in the kept earlier images (InstanceMapConfig.reproject_frames).
+        if self._kept:
+            late = vmap.birth[slots] >= born_from
+            late_points, late_slots = points[late], slots[late]
+            hpr = self.config.hidden_point_removal and self.config.reproject_hpr
+            if hpr:
+                map_points = vmap.points
+                map_points = map_points[vmap.birth[vmap.point_voxels] < born_from]
+            votes = []
+            for kept in (reversed(self._kept) if len(late_points) else ()):
+                kept_uv, kept_depth = project(kept.intrinsics, kept.T_world_camera, late_points)
+                kept_row, kept_col, kept_inside = pixel_indices(kept.intrinsics, kept_uv, kept_depth)
+                if not kept_inside.any():
+                    continue
+                occluders = None
+                if hpr:
+                    occluder_uv, occluder_depth = project(kept.intrinsics, kept.T_world_camera, map_points)
+                    occluders = map_points[pixel_indices(kept.intrinsics, occluder_uv, occluder_depth)[2]]
+                seen = self._visible(kept, late_points, kept_depth, kept_row, kept_col, kept_inside, hpr=hpr,
+                                     occluders=occluders)
+                _, m, c = self._label_view(kept, late_points[seen], late_slots[seen], kept_row[seen], kept_col[seen],
+                                           current, votes, weight=self.config.reproject_weight)
+                matched, created = matched + m, created + c
+            self._cast_votes(votes)
+        if self.config.reproject_frames:
+            self._kept = [*self._kept, view][-self.config.reproject_frames :]
+        lap("reproject")
+
+        self._labels, self._confidence = self._regularise()
+        lap("diffuse")
+        seconds["total"] = time.perf_counter() - start
+        report = FrameReport(frame_index=frame_index, points=new_points, projected=len(points), in_image=int(inside.sum()),
+                             visible=int(visible.sum()), segments=n_segments, matched=matched, created=created,
+                             seconds=seconds)
+        self.reports.append(report)
+        return report
+
+    def _visible(self, view: _View, points: np.ndarray, depth: np.ndarray, row: np.ndarray, col: np.ndarray,
+                 inside: np.ndarray, *, hpr: bool, occluders: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: the points of ``points`` (N, 3) projecting ``inside`` the image of ``view``
+        (at ``depth``, pixel ``row``, ``col``) that its camera sees: not behind the machine's body,
+        kept by hidden point removal (run together with ``occluders`` (M, 3), returns that may
+        hide them and are not asked about), not behind the z-buffer of the map's voxels in view."""
+        vmap = self.voxel_map
+        centre = view.T_world_camera[:3, 3]
+        visible = inside.copy()
+        if self.config.machine_occlusion and len(view.self_boxes) and visible.any():
+            visible[visible] = ~hidden_by_boxes(points[visible], centre, view.self_boxes,
+                                                margin_m=self.config.machine_occlusion_margin_m)
+        if hpr and visible.any():
+            asked = int(visible.sum())
+            cloud = points[visible] if occluders is None or not len(occluders) else np.vstack([points[visible], occluders])
+            visible[visible] = hidden_point_removal(cloud, centre, kernel=self.config.hpr_kernel,
+                                                   parameter=self.config.hpr_parameter, cell_m=self.config.hpr_cell_m)[:asked]
+        if self.config.zbuffer_occlusion and visible.any():
+            map_uv, map_depth = project(view.intrinsics, view.T_world_camera, vmap.means)
+            _, _, in_view = pixel_indices(view.intrinsics, map_uv, map_depth)
+            zbuffer = splat_depth_image(view.intrinsics, view.T_world_camera, vmap.means[in_view], vmap.config.voxel_size_m)
+            visible[visible] = depth[visible] <= zbuffer[row[visible], col[visible]] + self.config.zbuffer_tolerance_m
+        return visible
+
+    def _label_view(self, view: _View, points: np.ndarray, slots: np.ndarray, row: np.ndarray, col: np.ndarray,
+                    current: np.ndarray, votes: list, weight: float = 1.0) -> tuple[int, int, int]:
+        """Segment the visible returns ``points`` (N, 3) (voxel ``slots``, pixel ``row``, ``col``)
+        by the masks of ``view``, associate the segments of its masks that have no instance yet
+        (``view.instance_of_mask`` -1) with the map's instances or start new ones, and append
+        their votes to ``votes``. ``current`` (V,) are the labels the association compares with;
+        voxels that get their first stone votes here take that label in it, so that later views
+        of the same update associate with the instances this one started. Returns (segments
+        formed, matched, created)."""
+        masks_of_view = view.instance_of_mask
+        scores = view.scores
+        mask_of_point = view.label_image[row, col] if len(points) else np.zeros(0, dtype=np.int64)
+        fresh = masks_of_view[np.clip(mask_of_point, 0, None)] < 1 if len(masks_of_view) else np.zeros(len(points), dtype=bool)
+        candidates = np.where((mask_of_point >= 0) & fresh, mask_of_point, -1)
+        segments = self._segments(candidates, slots, len(masks_of_view))
+        assignment, ious = self._associate(segments, current, np.unique(slots))
         matched = created = 0
-        instance_of_mask = np.full(len(masks), -1, dtype=np.int64)
         for s, (mask_index, segment_voxels, n_points) in enumerate(segments):
             if assignment[s] >= 1:
                 instance_id, overlap = int(assignment[s]), float(ious[s])
@@ -273,32 +389,40 @@ class InstanceMap:
                 self._next_id += 1
                 self._observations[instance_id] = []
                 created += 1
-            instance_of_mask[mask_index] = instance_id
+            masks_of_view[mask_index] = instance_id
             self._observations[instance_id].append(StoneObservation(
-                frame_index=frame_index, mask_index=int(mask_index), mask_score=float(scores[mask_index]),
+                frame_index=view.frame_index, mask_index=int(mask_index), mask_score=float(scores[mask_index]),
                 segment_points=int(n_points), segment_voxels=len(segment_voxels), overlap_iou=overlap))
 
-        vmap.ensure_labels(self._next_id)
         point_label = np.zeros(len(points), dtype=np.int64)  # background unless in a kept mask
-        weight = np.full(len(points), self.config.background_vote)
-        if len(masks):
-            in_mask = mask_of_point >= 0
-            point_label[in_mask] = instance_of_mask[mask_of_point[in_mask]]  # -1: its segment was too small
-            weight[in_mask] = scores[mask_of_point[in_mask]]
-        voting = visible & (point_label >= 0) & ~uncertain
-        n_labels = vmap.label_count
-        cell, inverse = np.unique(slots[voting] * n_labels + point_label[voting], return_inverse=True)
-        vmap.votes[cell // n_labels, cell % n_labels] += np.bincount(inverse.ravel(), weights=weight[voting]).astype(np.float32)
-        lap("vote")
+        weight_of_point = np.full(len(points), self.config.background_vote)
+        in_mask = mask_of_point >= 0
+        if in_mask.any():
+            point_label[in_mask] = masks_of_view[mask_of_point[in_mask]]  # -1: its segment was too small
+            weight_of_point[in_mask] = scores[mask_of_point[in_mask]]
+        voting = point_label >= 0
+        if view.band is not None and len(points):
+            voting &= ~view.band[row, col]
+        votes.append((slots[voting], point_label[voting], weight_of_point[voting] * weight))
+        stone = voting & (point_label >= 1)
+        unlabelled = current[slots[stone]] < 0
+        current[slots[stone][unlabelled]] = point_label[stone][unlabelled]
+        return len(segments), matched, created
 
-        self._labels, self._confidence = self._regularise()
-        lap("diffuse")
-        seconds["total"] = time.perf_counter() - start
-        report = FrameReport(frame_index=frame_index, points=new_points, projected=len(points), in_image=int(inside.sum()),
-                             visible=int(visible.sum()), segments=len(segments), matched=matched, created=created,
-                             seconds=seconds)
-        self.reports.append(report)
-        return report
+    def _cast_votes(self, votes: list) -> None:
+        """Add the (slots, labels, weights) of ``votes`` to the map's vote counts."""
+        vmap = self.voxel_map
+        vmap.ensure_labels(self._next_id)
+        if not votes:
+            return
+        slots = np.concatenate([v[0] for v in votes])
+        labels = np.concatenate([v[1] for v in votes])
+        weights = np.concatenate([v[2] for v in votes])
+        if not len(slots):
+            return
+        n_labels = vmap.label_count
+        cell, inverse = np.unique(slots * n_labels + labels, return_inverse=True)
+        vmap.votes[cell // n_labels, cell % n_labels] += np.bincount(inverse.ravel(), weights=weights).astype(np.float32)
 
     def _segments(self, mask_of_point: np.ndarray, slots: np.ndarray, n_masks: int) -> list[tuple[int, np.ndarray, int]]:
         """[(mask index, unique voxel slots, returns)] of the masks with enough visible returns."""

@@ -8,10 +8,11 @@ Localisation (LaserSLAM, GNSS/IMU fusion, ICP scan matching) is upstream: each s
 
 Each voxel (cube of side ``voxel_size_m``, indexed by ``ijk = floor(p / voxel_size_m)`` in the
 world frame) stores its point count, the sums needed for its mean and covariance, the summed unit
-directions towards the sensors that saw it (to orient normals), the most recent raw points that
-fell into it, and label votes (column 0 background, column k instance k) with the diffused label
-state that ``perception.instances`` maintains. Voxel keys are the three indices packed into one
-int64 and looked up by binary search in a sorted copy: no per-point Python.
+directions towards the sensors that saw it (to orient normals), the sweep that created it, the
+most recent raw points that fell into it, and label votes (column 0 background, column k
+instance k) with the diffused label state that ``perception.instances`` maintains. Voxel keys
+are the three indices packed into one int64 and looked up by binary search in a sorted copy: no
+per-point Python.
 """
 
 from __future__ import annotations
@@ -153,6 +154,7 @@ class VoxelMap:
         k = config.points_per_voxel
         self._ring = np.zeros((0, k, 3))  # the most recent returns of each voxel, a ring buffer
         self._ring_next = np.zeros(0, dtype=np.int64)  # total returns ever written per voxel
+        self._birth = np.zeros(0, dtype=np.int64)  # sweeps integrated before the voxel's first return
         self._last_crop_centre: np.ndarray | None = None
         self.sweeps_integrated = 0
 
@@ -201,6 +203,12 @@ class VoxelMap:
     def label_state(self) -> np.ndarray:
         """(V, L) float32 the diffused label distribution (warm start of the next diffusion); writable view."""
         return self._state[: self._size, : self._labels]
+
+    @property
+    def birth(self) -> np.ndarray:
+        """(V,) int64 the value of ``sweeps_integrated`` when each voxel received its first return
+        (the sweep that created it: voxels with ``birth >= n`` are newer than the first n sweeps)."""
+        return self._birth[: self._size]
 
     def _ring_valid(self) -> np.ndarray:
         k = self.config.points_per_voxel
@@ -334,6 +342,7 @@ class VoxelMap:
             first = self._size
             self._grow(first + len(new_keys))
             self._keys[first : first + len(new_keys)] = new_keys
+            self._birth[first : first + len(new_keys)] = self.sweeps_integrated
             self._size = first + len(new_keys)
             slots[new] = first + inverse.ravel()
             order = np.argsort(self.keys, kind="stable")
@@ -370,6 +379,9 @@ class VoxelMap:
         """Make room for ``count`` label columns (background plus instances)."""
         if count <= self._labels:
             return
+        if count <= self._votes.shape[1]:  # the columns beyond label_count are kept zero
+            self._labels = count
+            return
         width = max(count, 2 * self._votes.shape[1])
         for name in ("_votes", "_state"):
             old = getattr(self, name)
@@ -382,7 +394,7 @@ class VoxelMap:
         if needed <= self._capacity:
             return
         capacity = max(needed, 2 * self._capacity, 1024)
-        for name in ("_keys", "_count", "_sum", "_sum_outer", "_view", "_votes", "_state", "_ring", "_ring_next"):
+        for name in ("_keys", "_count", "_sum", "_sum_outer", "_view", "_votes", "_state", "_ring", "_ring_next", "_birth"):
             old = getattr(self, name)
             new = np.zeros((capacity, *old.shape[1:]), dtype=old.dtype)
             new[: old.shape[0]] = old
@@ -404,7 +416,7 @@ class VoxelMap:
             return None
         old_to_new = np.full(self._size, -1, dtype=np.int64)
         old_to_new[inside] = np.arange(int(inside.sum()))
-        for name in ("_keys", "_count", "_sum", "_sum_outer", "_view", "_votes", "_state", "_ring", "_ring_next"):
+        for name in ("_keys", "_count", "_sum", "_sum_outer", "_view", "_votes", "_state", "_ring", "_ring_next", "_birth"):
             array = getattr(self, name)
             if name in ("_votes", "_state"):
                 array = array[:, : self._labels]
