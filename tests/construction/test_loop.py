@@ -147,3 +147,38 @@ def test_take_out_sets_aside_a_stone_nothing_rests_on(tmp_path, make_stone):
         loop.config = dataclasses.replace(loop.config, max_take_outs=1)
         assert not loop.take_out_beside_unreached_top()
         assert [r.status for r in database.placements(build_id)] == ["refined", "removed"]
+
+
+def test_where_a_released_stone_fell_the_planner_confirms_its_next_placements(tmp_path, make_stone, monkeypatch):
+    """A stone released 1.5 m above the ground falls; the supervisor takes it out, and the next
+    planner call asks the robustness check to confirm placements near where it was planned
+    (RobustnessConfig.confirm_at: that centroid), not elsewhere."""
+    import drystone.construction.loop as loop_module
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+    from drystone.twin.records import PlacementRecord
+
+    big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
+    small = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
+    on_ground = np.eye(4)
+    on_ground[:3, 3] = (1.0, 0.0, 0.1)
+    config = BuildConfig(**{**TINY, "simulated_scan": False})
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [(big, on_ground)], config)
+        database.commit_step(build_id, new_stones=[(small, "test")], placements=[], statuses=[], state={})
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        assert loop.fall_spots() == ()
+        high = np.eye(4)
+        high[:3, 3] = (2.2, 0.0, 1.5)
+        record = PlacementRecord(step=1, iteration=0, stone_id=small.id, status="planned", T_planned=high,
+                                 n_place=np.array([0.0, 0.0, 1.0]))
+        loop.records[1] = record
+        loop.execute(record)
+        assert "fell" in [e.kind for e in database.events(build_id) if e.stone_id == small.id]
+        assert loop.fall_spots() == ((2.2, 0.0, 1.5),)
+        seen = []
+        monkeypatch.setattr(loop_module, "plan", lambda scene, wall, inventory, *, config, **_: seen.append(config) or
+                            (_ for _ in ()).throw(RuntimeError("planned")))
+        with pytest.raises(RuntimeError, match="planned"):
+            loop.plan(loop.inventory())
+        assert seen[0].robustness.confirm_at == ((2.2, 0.0, 1.5),)

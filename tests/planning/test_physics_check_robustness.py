@@ -43,6 +43,20 @@ def test_a_box_balanced_on_an_edge_falls_under_release_error(setting):
     assert failures.tolist() == [4]
 
 
+def test_a_placement_that_passed_near_a_spot_where_one_fell_is_released_again_to_confirm(setting):
+    """The edge-balanced box fails every release. With one first release and one failure allowed
+    it passes the first stage; near a spot in confirm_at its three confirming releases count too
+    (4 failures); far from every such spot, or with no failure allowed (rejected at once), it is
+    not released again (1)."""
+    box, edge = setting["box"], _on_its_edge(2.0)[None]
+    near, far = ((2.1, 0.0, 0.3),), ((3.0, 0.0, 0.3),)
+    for max_failures, spots, expected in ((1, near, 4), (1, far, 1), (1, (), 1), (0, near, 1)):
+        config = RobustnessConfig(releases=1, confirm_releases=3, max_failures=max_failures, confirm_at=spots)
+        failures = release_check(setting["world"], setting["ground"], [box], np.zeros(1, dtype=np.int64), edge,
+                                 setting["parts"], rng=np.random.default_rng(0), config=config)
+        assert failures.tolist() == [expected], (max_failures, spots)
+
+
 def test_a_box_perched_on_the_corner_of_another_falls_and_one_resting_on_it_does_not(setting):
     """A box half overhanging the edge of a placed box, its centroid above that edge, tips off
     under release error; the same box resting squarely on the placed box stays."""
@@ -76,6 +90,10 @@ def test_no_releases_means_no_check_and_bad_settings_are_refused(setting):
     assert none.tolist() == [0]
     with pytest.raises(ValueError, match="releases"):
         RobustnessConfig(releases=-1)
+    with pytest.raises(ValueError, match="confirm_releases"):
+        RobustnessConfig(confirm_releases=-1)
+    with pytest.raises(ValueError, match="confirm_at"):
+        RobustnessConfig(confirm_at=((0.0, 1.0),))
     with pytest.raises(ValueError, match="fail_distance_m"):
         RobustnessConfig(fail_distance_m=0.0)
     with pytest.raises(ValueError, match="T_world_stone"):

@@ -14,7 +14,9 @@ two differ, and the refinement brings the twin back close to the truth. A superv
 paper's: "6 and about 25 such events") watches the truth: a released stone that moves more than
 ``fell_distance_m`` or turns more than ``settled_badly_deg`` while settling is taken out again,
 as is a stone already in the wall that is knocked that far; stones knocked less far but more than
-``disturbed_m`` are mapped and refined again. When the planner finds nothing even with a full
+``disturbed_m`` are mapped and refined again. Where a placement fell, the planner's later
+placements nearby must pass more releases (`_Loop.fall_spots`; not in the paper: one spot at the
+wall's end took six fallen stones in a row). When the planner finds nothing even with a full
 inventory, the supervisor takes out a stone beside the part of the top still short of the design
 (one nothing rests on), sets it aside and the planner tries again (``max_take_outs``; not in the
 paper: late in a build the sockets left are often narrower than every stone left).
@@ -487,7 +489,10 @@ class _Loop:
         def stage(name: str, done: int, total: int) -> None:
             self.report("planning", iteration=iteration, stage=name, done=done, total=total)
 
-        result = plan(self.twin_scene(), self.wall, inventory, config=self.planner_config, parts=self.parts,
+        config = self.planner_config
+        if spots := self.fall_spots():
+            config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, confirm_at=spots))
+        result = plan(self.twin_scene(), self.wall, inventory, config=config, parts=self.parts,
                       executor=self.executor, progress=stage)
         step = self.step
         records = [PlacementRecord(step=step + k, iteration=iteration, stone_id=p.stone_id, status="planned",
@@ -506,6 +511,18 @@ class _Loop:
         self.report("planned", iteration=iteration, placements=len(records), reason=result.reason,
                     seconds=sum(result.timings_s.values()))
         return result
+
+    def fall_spots(self) -> tuple[tuple[float, float, float], ...]:
+        """The planned centroids of this build's placements that fell or settled badly when
+        released (not those they knocked off): the planner confirms its placements near them with
+        more releases (RobustnessConfig.confirm_at)."""
+        spots = []
+        for event in self.database.events(self.build_id):
+            record = self.records.get(event.step)
+            if (event.kind in ("fell", "settled badly") and "knocked_by" not in event.detail
+                    and record is not None and record.stone_id == event.stone_id):
+                spots.append(tuple(float(v) for v in record.T_planned[:3, 3]))
+        return tuple(spots)
 
     def take_out_beside_unreached_top(self) -> bool:
         """Take out one wall stone that borders the part of the design's top not yet reached and

@@ -15,8 +15,9 @@ The robustness check (:func:`release_check`, not in the paper): a placement the 
 passes was dropped exactly at its registered pose, but a machine releases it a few centimetres
 and degrees off (`drystone.sim.execution`). Each placement is released a few times under sampled
 execution error, backed off vertically until clear (as the machine lowering it stops at first
-contact), and the releases after which it moved or turned past a threshold are counted; the
-planner rejects the placements that fail too many (PlannerConfig.robustness).
+contact), and the releases after which it moved or turned past a threshold are counted; those
+that pass near a spot where a placement fell before are released a few more times to confirm it;
+the planner rejects the placements that fail too many (PlannerConfig.robustness).
 """
 
 from __future__ import annotations
@@ -273,6 +274,24 @@ class RobustnessConfig:
 
     releases: int = 3
     """Releases per checked placement (0: no check)."""
+    confirm_releases: int = 3
+    """Further releases of a placement that passed the first ``releases`` and lies within
+    ``confirm_within_m`` of a spot in ``confirm_at``; their failures count with the first ones
+    against ``max_failures``. Three releases pass a placement that fails one release in three
+    30 % of the time, and late in a build the check sees many such placements: in ``drystone run
+    --seed 1`` (without this stage) 8 of 26 executed placements fell, 6 of them at one spot at the
+    wall's end, and there each of the four fallen placements replayed on the twin failed 4 of 12
+    releases (vertical back-off, static wall) or 4-7 of 12 (approach back-off, the neighbours free,
+    as the loop executes). Six releases pass such a placement 9 % of the time. Confirming every
+    placement (no ``confirm_at`` filter) made seed 1 complete with none fallen (92 %, 6 planner
+    iterations, 16 stones, loaded), but seed 0 stalled: from its fifth iteration on most
+    iterations found every chosen placement fragile, four take-outs, 56 % after 17 iterations
+    (loaded, 35 min). So the loop asks for it only where its placements fell (0: never)."""
+    confirm_within_m: float = 0.25
+    """A placement whose centroid lies this close to a spot in ``confirm_at`` is confirmed."""
+    confirm_at: tuple[tuple[float, float, float], ...] = ()
+    """World points where confirmation is asked for (the construction loop: the planned centroids
+    of the placements that fell or settled badly in this build)."""
     max_failures: int = 0
     """A placement that fails more releases than this is rejected ("fragile")."""
     fail_distance_m: float = 0.3
@@ -299,10 +318,13 @@ class RobustnessConfig:
     machine error should pass its own."""
 
     def __post_init__(self) -> None:
-        if self.releases < 0 or self.max_failures < 0 or self.rounds < 1 or self.pool < 0:
-            raise InputError(f"releases, max_failures and pool must be >= 0 and rounds >= 1, got {self.releases}, "
-                             f"{self.max_failures}, {self.pool} and {self.rounds}")
-        for name in ("fail_distance_m", "fail_rotation_deg", "time_s"):
+        if self.releases < 0 or self.confirm_releases < 0 or self.max_failures < 0 or self.rounds < 1 or self.pool < 0:
+            raise InputError(f"releases, confirm_releases, max_failures and pool must be >= 0 and rounds >= 1, got "
+                             f"{self.releases}, {self.confirm_releases}, {self.max_failures}, {self.pool} and {self.rounds}")
+        spots = np.asarray(self.confirm_at, dtype=float)
+        if len(self.confirm_at) and (spots.ndim != 2 or spots.shape[1] != 3 or not np.all(np.isfinite(spots))):
+            raise InputError(f"confirm_at must be finite (x, y, z) points, got {self.confirm_at!r}")
+        for name in ("fail_distance_m", "fail_rotation_deg", "confirm_within_m", "time_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be positive, got {value}")
@@ -327,7 +349,9 @@ def release_check(
     config: RobustnessConfig = RobustnessConfig(),
     executor: Executor | None = None,
 ) -> np.ndarray:
-    """(N,) int64: how many of ``config.releases`` releases of each placement failed.
+    """(N,) int64: how many releases of each placement failed: ``config.releases`` of each, then
+    ``config.confirm_releases`` more of those that had failed at most ``config.max_failures`` and
+    lie within ``config.confirm_within_m`` of a point of ``config.confirm_at``.
 
     Each release: the planned pose ``T_world_stone[i]`` moved by sampled execution error
     (`perturbed_pose`), backed off vertically until it clears the scene's ground and placed stones
@@ -338,19 +362,31 @@ def release_check(
     T_world_stone = np.asarray(T_world_stone, dtype=float)
     if stone_index.ndim != 1 or T_world_stone.shape != (len(stone_index), 4, 4):
         raise InputError(f"stone_index must be (N,) and T_world_stone (N, 4, 4), got {stone_index.shape} and {T_world_stone.shape}")
-    count, releases = len(stone_index), config.releases
-    if count == 0 or releases == 0:
-        return np.zeros(count, dtype=np.int64)
+    failures = np.zeros(len(stone_index), dtype=np.int64)
+    if len(stone_index) == 0 or config.releases == 0:
+        return failures
     ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
     obstacles = [(p.stone.distance_field, p.T_world_stone) for p in scene.placed]
-    up = np.array([0.0, 0.0, 1.0])
-    poses = np.empty((count * releases, 4, 4))
-    for i in range(count):
-        points = stones[int(stone_index[i])].low_vertices
-        for k in range(releases):
-            T = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
-            poses[i * releases + k], _ = back_off(points, T, up, obstacles, ground.height_at,
-                                                  config=config.execution)
-    drops = check_candidates(world, stones, np.repeat(stone_index, releases), poses, parts, executor=executor)
-    failed = np.array([not d.survived for d in drops], dtype=bool).reshape(count, releases)
-    return failed.sum(axis=1).astype(np.int64)
+
+    def release(which: np.ndarray, releases: int) -> None:
+        poses = np.empty((len(which) * releases, 4, 4))
+        for j, i in enumerate(which):
+            points = stones[int(stone_index[i])].low_vertices
+            for k in range(releases):
+                T = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
+                poses[j * releases + k], _ = back_off(points, T, np.array([0.0, 0.0, 1.0]), obstacles, ground.height_at,
+                                                      config=config.execution)
+        drops = check_candidates(world, stones, np.repeat(stone_index[which], releases), poses, parts, executor=executor)
+        failures[which] += np.array([not d.survived for d in drops], dtype=bool).reshape(len(which), releases).sum(axis=1)
+
+    release(np.arange(len(stone_index)), config.releases)
+    passed = np.flatnonzero(failures <= config.max_failures)
+    if config.confirm_at and len(passed):
+        spots = np.asarray(config.confirm_at, dtype=float)
+        gaps = np.linalg.norm(T_world_stone[passed, None, :3, 3] - spots[None], axis=2).min(axis=1)
+        passed = passed[gaps <= config.confirm_within_m]
+    else:
+        passed = passed[:0]
+    if config.confirm_releases and len(passed):
+        release(passed, config.confirm_releases)
+    return failures
