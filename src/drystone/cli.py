@@ -88,8 +88,9 @@ DEMO = {"wall": "demo", "stones": 48, "size_range": (0.4, 0.65), "inventory_min"
         "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0,
         "grasp_planning": False}
 """The main job's embedded defaults: a 2 m x 0.8 m wall from 48 site stones, in about 10 minutes on 2 cores
-(quiet: seed 0 complete in 9.7 and, repeated, 8.3 min, seed 1 in 10.6 min; with 36 site stones and 24 at most in the
-inventory seed 0 stopped at 5.6 min, the stones left too round for the sockets left).
+(quiet: seed 0 complete in 6.9 min, seed 1 in 6.8 min, on a day this machine ran ~30 % faster than when seed 0
+took 9.7 min; with 36 site stones and 24 at most in the inventory seed 0 stopped at 5.6 min, the stones left too
+round for the sockets left).
 It picks with the stand-in grasp: with planned grasps (``drystone build --wall demo``) a third of the
 site stones get no valid grasp on their perceived segment and most wall placements no pick-and-place
 plan yet, so the demo wall would stay a few stones high (README, "What works today")."""

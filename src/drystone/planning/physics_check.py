@@ -267,7 +267,8 @@ class RobustnessConfig:
     and four stopped with the top over 51-78 % of the design when every remaining choice was
     fragile (the demo as then shipped, 36 site stones, quiet, two workers: 15 stones, 51 %). With
     the loop's take-out and 48 site stones (the demo now) both quiet runs completed (seeds 0 and
-    1), but 2 and 8 of their placements that passed this check fell when executed.
+    1), but 2 and 8 of their placements that passed this check fell when executed (8: most at one
+    spot, where the confirming releases, ``confirm_releases``, now catch them).
 
     Cost: releases x the checked placements, up to a few hundred drops per planner iteration late
     in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded)."""
@@ -286,7 +287,9 @@ class RobustnessConfig:
     placement (no ``confirm_at`` filter) made seed 1 complete with none fallen (92 %, 6 planner
     iterations, 16 stones, loaded), but seed 0 stalled: from its fifth iteration on most
     iterations found every chosen placement fragile, four take-outs, 56 % after 17 iterations
-    (loaded, 35 min). So the loop asks for it only where its placements fell (0: never)."""
+    (loaded, 35 min). So the loop asks for it only where its placements fell: seed 1 then
+    complete after 9 iterations instead of 15, 17 stones, 1 fell (and knocked one off) instead of
+    8; seed 0 the same wall to the last digit (its one later fall was elsewhere) (0: never)."""
     confirm_within_m: float = 0.25
     """A placement whose centroid lies this close to a spot in ``confirm_at`` is confirmed."""
     confirm_at: tuple[tuple[float, float, float], ...] = ()
