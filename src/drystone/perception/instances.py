@@ -125,8 +125,9 @@ class InstanceMapConfig:
     an instance now). Our extension: on simulated piles the camera sees many stones one or two
     poses before the LiDARs return from them, and those returns met no mask that showed the
     stone large. 0: each image labels only what the map holds when it is taken (the paper).
-    Measured (truth masks, 4 held-out piles, 6 views): AP50 (> 30 % visible) 0.74 with 0, 0.81
-    with 5 (2: 0.76)."""
+    Measured (truth masks, 4 held-out piles, 6 views, with the first cabin-LiDAR mount, whose
+    beams the cab roof mostly blocked: `drystone.sim.site_views.MachineConfig.cabin_lidar_m`): AP50
+    (> 30 % visible) 0.74 with 0, 0.81 with 5 (2: 0.76)."""
     reproject_weight: float = 0.5
     """Weight of those late votes relative to the votes of the image being integrated: the new
     returns are mostly ones the earlier camera could not see (the far sides, the ground behind

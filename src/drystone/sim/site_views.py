@@ -79,13 +79,18 @@ class MachineConfig:
     gripper_half_extents_m: tuple[float, float, float] = (0.2, 0.55, 0.4)
     """The gripper (rotator, palm and jaws) as one box hanging below the dipper tip (heap.toml: jaws
     reach 0.40 m below a 0.30 m palm, openings up to 1.3 m)."""
-    cabin_lidar_m: tuple[float, float, float] = (0.55, 0.1, 3.55)
-    """Cabin LiDAR position in the slew frame: on the roof, right of the cab."""
+    cabin_lidar_m: tuple[float, float, float] = (0.9, 0.55, 3.55)
+    """Cabin LiDAR position in the slew frame: on the roof, at the middle of the cab's front edge.
+    Of its rays toward the ground 3-8 m ahead (within +-2 m, where `observe_site` puts the pile,
+    cabin slewed as it slews it) the machine's body blocks 0.8 %; at the first mount, 35 cm behind
+    the roof's front edge and 10 cm above it at (0.55, 0.1, 3.55), the roof blocked 87 %, and the
+    cabin LiDAR gave about 1 % of the stone returns (the arm LiDAR the rest)."""
     cabin_lidar_pitch_deg: float = 10.0
     """Cabin LiDAR tilted down by this much (its FOV then reaches the ground in front)."""
-    camera_in_lidar_m: tuple[float, float, float] = (0.5, 0.3, -0.3)
-    """True position of the cabin camera in the cabin-LiDAR frame: ahead of, left of and below it,
-    at the front of the cab (the model's cab is a solid box, so the camera sits just outside it)."""
+    camera_in_lidar_m: tuple[float, float, float] = (0.1553, -0.15, -0.3608)
+    """True position of the cabin camera in the cabin-LiDAR frame: below it, at the front of the
+    cab (the model's cab is a solid box, so the camera sits just outside it), at (0.99, 0.4, 3.17)
+    in the slew frame (where it was with the first LiDAR mount, to 0.02 mm)."""
     camera_pitch_deg: float = 28.0
     """The camera looks forward and down by this much (relative to the slew frame): at the ground
     about 6 m ahead, where the stones are (base 4-7 m from them, camera about 3.3 m up)."""
