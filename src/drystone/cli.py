@@ -738,6 +738,10 @@ def build_parser() -> argparse.ArgumentParser:
     seg_train.add_argument("--out", required=True, help="the model file to write")
     seg_train.add_argument("--test", default=None, help="held-out folder of .npz to evaluate on afterwards")
     seg_train.add_argument("--max-samples", type=int, default=None)
+    seg_train.add_argument("--init", default=None, help="continue from this model's weights and settings (default: new weights)")
+    seg_train.add_argument("--working-width", type=int, default=None,
+                           help="run the network at this image width (with --init: its area thresholds scale along)")
+    seg_train.add_argument("--learning-rate", type=float, default=None, help="peak learning rate (default 3e-3)")
     seg_evaluate = segment.add_parser("evaluate", help="mask precision, recall, AP50 at IoU 0.5 on a folder of .npz")
     seg_evaluate.add_argument("dir")
     seg_evaluate.add_argument("--model", default=None, help="model file (default: the shipped one)")

@@ -3,6 +3,8 @@ removal and the instance metrics, on geometry built here with known answers."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -307,3 +309,44 @@ def test_adding_label_columns_keeps_the_votes_and_does_not_reallocate_within_cap
     assert voxel_map.label_count == width and voxel_map._votes.shape[1] == width
     np.testing.assert_array_equal(voxel_map.votes[:, 2], [1.0, 2.0])
     assert not voxel_map.votes[:, 3:].any()
+
+
+def test_a_mask_joining_two_stones_the_map_tells_apart_does_not_merge_them():
+    from drystone.perception.segment2d import Segmentation
+
+    rng = np.random.default_rng(5)
+    mesh, owner, _ = _scene()
+    target = np.array([0.0, 0.4, 0.3])
+    # Three nearby poses: the later images see almost only voxels the first one labelled.
+    eyes = [(np.array([3.0, -1.0, 2.0]), np.array([3.0, -0.2, 2.8])), (np.array([3.2, -0.6, 2.1]), np.array([3.2, 0.2, 2.9])),
+            (np.array([2.8, -1.4, 1.9]), np.array([2.8, -0.6, 2.7]))]
+    frames = [_frame(mesh, owner, camera, lidar, target, rng) for camera, lidar in eyes]
+
+    def masks(frame, joined: bool) -> Segmentation:
+        instance = frame.image.instance
+        if joined:  # a segmenter's mistake: both stones in one mask
+            return Segmentation(masks=(instance >= 0)[None], scores=np.ones(1))
+        return Segmentation(masks=np.stack([instance == 0, instance == 1]), scores=np.ones(2))
+
+    # The first image parts the stones, the next two join them.
+    segmentations = [masks(frames[0], False), masks(frames[1], True), masks(frames[2], True)]
+    points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
+    truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
+
+    def stones_found(config: InstanceMapConfig) -> set[int]:
+        given = iter(segmentations)
+        instance_map = perceive(frames, lambda _rgb: next(given), config=config)
+        voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
+        found = set()
+        for instance in instance_map.instances():
+            own = instance_map.voxel_labels == instance.id
+            for stone in (0, 1):
+                iou = np.sum(own & (voxel_truth == stone)) / np.sum(own | (voxel_truth == stone))
+                if iou > 0.9:
+                    found.add(stone)
+        return found
+
+    base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05))
+    assert stones_found(base) == {0, 1}
+    # Without the rule the joined masks outvote the first image: one instance takes both stones.
+    assert len(stones_found(dataclasses.replace(base, merged_mask_cover=None))) < 2

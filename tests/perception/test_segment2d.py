@@ -274,7 +274,8 @@ def test_shipped_model_loads_and_finds_stones():
     if not default_model_path().is_file():
         pytest.skip("no shipped segmenter model in this checkout")
     segmenter = StoneSegmenter.load()
-    assert segmenter.config.architecture() == SegmenterConfig().architecture()
+    assert segmenter.config.widths == SegmenterConfig().widths
+    assert segmenter.config.working_width_px == 640  # the cabin camera's 640 x 480 (sim.site_views)
     rgb, _ = textured_image(np.random.default_rng(5), (240, 320), [((120, 100), 40), ((130, 220), 45)])
     result = segmenter.predict(rgb)
     assert result.masks.shape[1:] == (240, 320)
@@ -309,3 +310,25 @@ def test_finetune_on_coco_then_the_evaluate_command(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="holds no .npz"):
         st.evaluate(tuned, tmp_path / "empty")
+
+
+def test_training_continues_a_model_at_another_working_width(tmp_path):
+    rng = np.random.default_rng(3)
+    folder = tmp_path / "renders"
+    folder.mkdir()
+    rgb, instance = textured_image(rng, (64, 96), [((30, 30), 14), ((34, 66), 13)])
+    np.savez_compressed(folder / "image_000000.npz", rgb=rgb, instance=instance.astype(np.int16))
+    base = StoneSegmenter(build_network(TINY.widths), config=TINY, metadata={"dataset": "discs"})
+    base.save(tmp_path / "base.pt")
+    config = st.TrainingConfig(steps=2, batch_size=2, crop_px=(64, 96), threads=1)
+    continued, _ = st.train(folder, tmp_path / "wide.pt", config=config, initial=tmp_path / "base.pt",
+                            working_width_px=2 * TINY.working_width_px)
+    loaded = StoneSegmenter.load(tmp_path / "wide.pt")
+    assert loaded.config.working_width_px == 2 * TINY.working_width_px
+    # The area thresholds keep their share of the image: four times the pixels at twice the width.
+    assert loaded.config.min_area_px == 4 * TINY.min_area_px
+    assert loaded.config.min_seed_area_px == 4 * TINY.min_seed_area_px
+    assert loaded.config.widths == TINY.widths and loaded.metadata["dataset"].startswith("discs; then ")
+    assert len(loaded.metadata["trainings"]) == 1 and loaded.metadata["trainings"][0]["steps"] == 2
+    with pytest.raises(InputError, match="not both"):
+        st.train(folder, tmp_path / "x.pt", config=config, initial=base, segmenter_config=TINY)

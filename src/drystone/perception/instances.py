@@ -100,6 +100,15 @@ class InstanceMapConfig:
     pair is typically 0.5-0.9; 0.2 leaves room for pose error and partial masks."""
     min_match_voxels: int = 3
     """Fewest voxels a segment must share with an instance to be associated with it."""
+    merged_mask_cover: float | None = 0.5
+    """A segment that covers at least this share of the voxels this view sees of an instance
+    other than its own comes from a mask that spans stones the map already tells apart (the
+    learned masks often join two touching stones in one view and part them in the next); its
+    returns in that instance's voxels vote for that instance, not for the mask's. Our extension.
+    None: every return in a mask votes for the mask's instance (the paper). Measured with the
+    shipped segmenter on 4 simulated tuning piles (seeds 2000-2003, not the benchmark's), 6 views:
+    AP50 (> 30 % visible) 0.910 with None, 0.925 with 0.5 (0.3 and 0.7: 0.92-0.93); on the
+    benchmark's first 4 piles 0.787 and 0.831; with truth masks 0.947 either way."""
     boundary_ignore_px: int = 1
     """Returns projecting within this many pixels of a mask's boundary do not vote: a boundary
     pixel is part stone and part background, a return projects anywhere in it, and the
@@ -148,6 +157,8 @@ class InstanceMapConfig:
             raise InputError(f"hpr_kernel must be 'exponential' or 'spherical', got {self.hpr_kernel!r}")
         if self.min_segment_points < 1 or self.min_segment_voxels < 1 or self.min_instance_voxels < 1:
             raise InputError("min_segment_points, min_segment_voxels and min_instance_voxels must be >= 1")
+        if self.merged_mask_cover is not None and not 0.0 < self.merged_mask_cover <= 1.0:
+            raise InputError(f"merged_mask_cover must be in (0, 1] or None, got {self.merged_mask_cover}")
         if not 0.0 < self.min_match_iou <= 1.0:
             raise InputError(f"min_match_iou must be in (0, 1], got {self.min_match_iou}")
         if not self.reproject_weight >= 0:
@@ -379,7 +390,7 @@ class InstanceMap:
         fresh = masks_of_view[np.clip(mask_of_point, 0, None)] < 1 if len(masks_of_view) else np.zeros(len(points), dtype=bool)
         candidates = np.where((mask_of_point >= 0) & fresh, mask_of_point, -1)
         segments = self._segments(candidates, slots, len(masks_of_view))
-        assignment, ious = self._associate(segments, current, np.unique(slots))
+        assignment, ious, covered = self._associate(segments, current, np.unique(slots))
         matched = created = 0
         for s, (mask_index, segment_voxels, n_points) in enumerate(segments):
             if assignment[s] >= 1:
@@ -401,6 +412,13 @@ class InstanceMap:
         if in_mask.any():
             point_label[in_mask] = masks_of_view[mask_of_point[in_mask]]  # -1: its segment was too small
             weight_of_point[in_mask] = scores[mask_of_point[in_mask]]
+        # A mask spanning instances the map tells apart votes for each of them in its voxels
+        # (InstanceMapConfig.merged_mask_cover).
+        for (mask_index, _, _), others in zip(segments, covered):
+            others = others[others != masks_of_view[mask_index]]
+            if len(others):
+                theirs = (mask_of_point == mask_index) & np.isin(current[slots], others)
+                point_label[theirs] = current[slots[theirs]]
         voting = point_label >= 0
         if view.band is not None and len(points):
             voting &= ~view.band[row, col]
@@ -444,9 +462,11 @@ class InstanceMap:
                 segments.append((k, voxels, len(members)))
         return segments
 
-    def _associate(self, segments, current: np.ndarray, visible_voxels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _associate(self, segments, current: np.ndarray,
+                   visible_voxels: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
         """Instance id (or -1) and IoU per segment: for each instance, its best-fitting segment of this
-        view (one-to-one, maximum total IoU, at least ``min_match_iou`` and ``min_match_voxels``).
+        view (one-to-one, maximum total IoU, at least ``min_match_iou`` and ``min_match_voxels``);
+        and per segment the instances it covers (``merged_mask_cover``; its own among them).
 
         The IoU compares the segment's voxels that the map had already labelled with the
         instance's voxels this view sees: voxels seen for the first time (the side of a stone that
@@ -455,8 +475,9 @@ class InstanceMap:
 
         assignment = np.full(len(segments), -1, dtype=np.int64)
         ious = np.zeros(len(segments))
+        covered = [np.zeros(0, dtype=np.int64) for _ in segments]
         if not segments or self._next_id <= 1:
-            return assignment, ious
+            return assignment, ious, covered
         n_labels = self._next_id
         seen = current[visible_voxels]
         visible_size = np.bincount(seen[seen >= 1], minlength=n_labels).astype(float)
@@ -467,12 +488,15 @@ class InstanceMap:
             overlap = np.bincount(labels[labels >= 1], minlength=n_labels).astype(float)
             union = known + visible_size - overlap
             iou[s] = np.divide(overlap, union, out=np.zeros(n_labels), where=(union > 0) & (overlap >= self.config.min_match_voxels))
+            if self.config.merged_mask_cover is not None:
+                covers = (overlap >= self.config.min_match_voxels) & (overlap >= self.config.merged_mask_cover * visible_size)
+                covered[s] = np.flatnonzero(covers[1:]) + 1
         iou[:, 0] = 0.0
         rows, cols = linear_sum_assignment(-iou)
         good = iou[rows, cols] >= self.config.min_match_iou
         assignment[rows[good]] = cols[good]
         ious[rows[good]] = iou[rows[good], cols[good]]
-        return assignment, ious
+        return assignment, ious, covered
 
     def _current_labels(self) -> np.ndarray:
         """(V,) label per voxel now (new voxels unlabelled): the diffused state, or the votes."""

@@ -23,11 +23,17 @@ largest d (a confident core and a confident mask).
 
 Resolution. The network runs at ``working_width_px`` (the image is resized, aspect kept, and
 padded to a multiple of 32); its maps are resized back to the input's resolution before grouping,
-so masks have the input image's shape.
+so masks have the input image's shape. The convolutions do not depend on it, so a model may be
+trained further at another width (`drystone.perception.segment_training.train` with ``initial``).
 
 :meth:`StoneSegmenter.load` without a path reads the model shipped in
-``drystone/perception/models/segment2d.pt`` (trained on the simulator's renders by
-`drystone.perception.segment_training.train`).
+``drystone/perception/models/segment2d.pt``: trained on 320 x 240 renders of simulated piles, then
+trained further at 640 px on 640 x 480 views from the simulated excavator's cabin camera, its arm
+in sight (`drystone.sim.camera.render_dataset` with ``machine_fraction=1``), which is the camera
+the site perception sees through. Its file's metadata lists every run's data and settings.
+Only running the 320 px network at 640 px raised the 3D AP50 (> 30 % visible) of
+``benchmarks/perception.py --piles 4`` from 0.57 to 0.72 (the outlines of small stones); with the
+training at that width it is 0.79 on 8 piles (README).
 """
 
 from __future__ import annotations
@@ -100,14 +106,15 @@ class SegmenterConfig:
     """Channels of each level of the U-Net: the first at the working resolution, each next one at
     half the previous one's."""
     working_width_px: int = 320
-    """Width the image is resized to before the network (the simulator renders 320 x 240)."""
+    """Width the image is resized to before the network (`drystone segment dataset` renders
+    320 x 240 by default; the shipped model runs at 640, the cabin camera's width)."""
     foreground_threshold: float = 0.5
     """Foreground probability at or above which a pixel belongs to a stone."""
     seed_threshold: float = 0.45
     """Normalised boundary distance d at or above which a foreground pixel is a stone's core (seed)."""
     min_area_px: int = 40
     """Instances smaller than this, in pixels at the working resolution, are dropped (0.05 % of
-    320 x 240: stones too small or too hidden to grasp)."""
+    the image: stones too small or too hidden to grasp; the shipped model's 160 at 640 x 480)."""
     min_seed_area_px: int = 6
     """Seeds smaller than this (pixels at the working resolution) are noise and merged by the watershed."""
 

@@ -19,6 +19,10 @@ Loss. Foreground: binary cross-entropy plus soft Dice. Boundary distance: binary
 against the normalised distance target, weighted to the stones (on the background it is not used
 by the grouping).
 
+Continuing. :func:`train` with ``initial`` starts from a trained model instead of new weights,
+optionally at another working width (``drystone segment train DIR --init MODEL --working-width
+640``): how the shipped model moved from the 320 x 240 renders to the cabin camera's views.
+
 Schedule. AdamW with a short warm-up and a cosine decay whose progress is the larger of the step
 fraction and the time fraction, so a time budget ends at a low learning rate too; a checkpoint is
 written every ``checkpoint_seconds`` so an interrupted run leaves a usable model.
@@ -61,7 +65,8 @@ IGNORE = -3
 class TrainingConfig:
     """How the segmenter is trained (module docstring). The shipped model: these defaults with
     ``crop_px=(160, 224)``, 40 minutes on one thread, then continued on the same renders plus
-    cabin views with the machine in sight (its file's metadata lists each run's settings)."""
+    cabin views with the machine in sight; then continued at a working width of 640 px on 640 x 480
+    cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up). Its file's metadata lists each run's data and settings."""
 
     steps: int = 20000
     """Optimiser steps at most."""
@@ -555,18 +560,44 @@ def train(
     *,
     config: TrainingConfig = TrainingConfig(),
     segmenter_config: SegmenterConfig | None = None,
+    initial: StoneSegmenter | str | os.PathLike | None = None,
+    working_width_px: int | None = None,
     max_samples: int | None = None,
     progress: Callable[[int, int, float, float], None] | None = None,
 ) -> tuple[StoneSegmenter, list[dict]]:
-    """Train a new segmenter on a synthetic dataset folder (module docstring) and write it to
-    ``out_path`` (checkpoints on the way); ``segmenter_config`` None: the defaults. Returns the
-    segmenter and the loss history."""
+    """Train a segmenter on a synthetic dataset folder (module docstring) and write it to
+    ``out_path`` (checkpoints on the way); returns the segmenter and the loss history.
+
+    New weights by default (``segmenter_config`` None: the defaults). With ``initial`` (a
+    `StoneSegmenter` or model file) training continues from its weights and settings instead;
+    ``working_width_px`` then runs its network at another resolution (the convolutions do not
+    depend on it), and the grouping's area thresholds, given at the working resolution, are
+    scaled with it so that they keep the same share of the image. This is how the shipped model
+    went from the 320 x 240 renders to the cabin camera's 640 x 480 views."""
     torch = _torch()
-    segmenter_config = SegmenterConfig() if segmenter_config is None else segmenter_config
     samples = read_dataset(dataset_dir, max_samples=max_samples)
     torch.manual_seed(config.seed)
-    segmenter = StoneSegmenter(build_network(segmenter_config.widths), config=segmenter_config,
-                               metadata={"dataset": str(dataset_dir)})
+    if initial is None:
+        if working_width_px is not None:
+            segmenter_config = replace(SegmenterConfig() if segmenter_config is None else segmenter_config,
+                                       working_width_px=working_width_px)
+        segmenter_config = SegmenterConfig() if segmenter_config is None else segmenter_config
+        segmenter = StoneSegmenter(build_network(segmenter_config.widths), config=segmenter_config,
+                                   metadata={"dataset": str(dataset_dir)})
+        return fit(segmenter, samples, out_path, config=config, progress=progress)
+    if segmenter_config is not None:
+        raise InputError("give either segmenter_config (new weights) or initial (continue a model), not both")
+    start = initial if isinstance(initial, StoneSegmenter) else StoneSegmenter.load(initial)
+    start_config = start.config
+    if working_width_px is not None and working_width_px != start_config.working_width_px:
+        area = (working_width_px / start_config.working_width_px) ** 2
+        start_config = replace(start_config, working_width_px=working_width_px,
+                               min_area_px=round(start_config.min_area_px * area),
+                               min_seed_area_px=round(start_config.min_seed_area_px * area))
+    metadata = dict(start.metadata)
+    metadata["dataset"] = (f"{metadata.get('dataset', 'unknown')}; then {dataset_dir} "
+                           f"at working width {start_config.working_width_px} px")
+    segmenter = StoneSegmenter(start.network, config=start_config, metadata=metadata)
     return fit(segmenter, samples, out_path, config=config, progress=progress)
 
 
@@ -738,10 +769,14 @@ def _config_from_args(args, base: TrainingConfig) -> TrainingConfig:
 
 
 def segment_train_command(args) -> int:
-    """``drystone segment train DIR --out FILE [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
+    """``drystone segment train DIR --out FILE [--init MODEL] [--working-width PX] [--learning-rate LR]
+    [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
     config = _config_from_args(args, TrainingConfig())
-    segmenter, _ = train(args.dir, args.out, config=config, max_samples=getattr(args, "max_samples", None),
-                         progress=_progress_printer("train"))
+    if getattr(args, "learning_rate", None) is not None:
+        config = replace(config, learning_rate=args.learning_rate)
+    segmenter, _ = train(args.dir, args.out, config=config, initial=getattr(args, "init", None),
+                         working_width_px=getattr(args, "working_width", None),
+                         max_samples=getattr(args, "max_samples", None), progress=_progress_printer("train"))
     print(f"wrote {args.out}: {segmenter.parameter_count()} parameters, "
           f"{segmenter.metadata['trainings'][-1]['steps']} steps in {segmenter.metadata['trainings'][-1]['seconds']:.0f} s")
     if getattr(args, "test", None):
