@@ -66,7 +66,8 @@ class TrainingConfig:
     """How the segmenter is trained (module docstring). The shipped model: these defaults with
     ``crop_px=(160, 224)``, 40 minutes on one thread, then continued on the same renders plus
     cabin views with the machine in sight; then continued at a working width of 640 px on 640 x 480
-    cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up). Its file's metadata lists each run's data and settings."""
+    cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up). Its file's metadata lists
+    each run's data and settings."""
 
     steps: int = 20000
     """Optimiser steps at most."""
@@ -578,10 +579,9 @@ def train(
     samples = read_dataset(dataset_dir, max_samples=max_samples)
     torch.manual_seed(config.seed)
     if initial is None:
-        if working_width_px is not None:
-            segmenter_config = replace(SegmenterConfig() if segmenter_config is None else segmenter_config,
-                                       working_width_px=working_width_px)
         segmenter_config = SegmenterConfig() if segmenter_config is None else segmenter_config
+        if working_width_px is not None:
+            segmenter_config = replace(segmenter_config, working_width_px=working_width_px)
         segmenter = StoneSegmenter(build_network(segmenter_config.widths), config=segmenter_config,
                                    metadata={"dataset": str(dataset_dir)})
         return fit(segmenter, samples, out_path, config=config, progress=progress)
@@ -762,7 +762,7 @@ def _config_from_args(args, base: TrainingConfig) -> TrainingConfig:
     changes = {}
     if getattr(args, "minutes", None) is not None:
         changes["max_seconds"] = 60.0 * args.minutes
-    for name in ("steps", "threads", "seed"):
+    for name in ("steps", "threads", "seed", "learning_rate"):
         if getattr(args, name, None) is not None:
             changes[name] = getattr(args, name)
     return replace(base, **changes)
@@ -772,8 +772,6 @@ def segment_train_command(args) -> int:
     """``drystone segment train DIR --out FILE [--init MODEL] [--working-width PX] [--learning-rate LR]
     [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
     config = _config_from_args(args, TrainingConfig())
-    if getattr(args, "learning_rate", None) is not None:
-        config = replace(config, learning_rate=args.learning_rate)
     segmenter, _ = train(args.dir, args.out, config=config, initial=getattr(args, "init", None),
                          working_width_px=getattr(args, "working_width", None),
                          max_samples=getattr(args, "max_samples", None), progress=_progress_printer("train"))
