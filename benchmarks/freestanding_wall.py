@@ -92,7 +92,10 @@ def main() -> None:
                                       f"{errors['orientation_mean']:.3f} +- {errors['orientation_std']:.3f})"),
          "(0.128 +- 0.088, 0.218 +- 0.172)"),
         ("stones taken out (fell / settled badly)", metrics["stones_removed"], "6 and ~25"),
-        ("compute per placed stone, min (goal < 1)", round(compute / 60 / placed, 2), "~1.2 (4.8 min / ~4)"),
+        ("planner compute per placed stone, min (goal < 1)", round(metrics["compute_s_per_placed_stone"] / 60, 2),
+         "~1.2 (4.8 min / ~4)"),
+        ("planner compute per iteration, min", round(metrics["compute_s_per_iteration"] / 60, 2), "~4.8"),
+        ("wall-clock per placed stone, min (the simulated site, scans and picks included)", round(compute / 60 / placed, 2), "-"),
     ]
     print(f"\n{'figure':48s} {'drystone':>34s} {'paper':>34s}")
     for name, ours, paper in rows:

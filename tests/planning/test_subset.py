@@ -189,6 +189,31 @@ def test_heuristic_on_a_large_instance_is_feasible_and_close():
     assert heuristic.gap >= (exact.total_fitness - heuristic.total_fitness) / heuristic.upper_bound - 1e-9
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_clique_cover_covers_every_conflict_with_true_cliques_either_way(seed):
+    # The planner's graphs: every pair of one stone's candidates, plus overlaps of nearby ones.
+    from scipy.spatial import cKDTree
+
+    from drystone.planning.subset import _check_conflicts, _clique_cover, _clique_cover_sets
+
+    rng = np.random.default_rng(seed)
+    stones = rng.integers(0, 6, 150)
+    same = np.argwhere(np.triu(stones[:, None] == stones[None, :], k=1))
+    overlaps = cKDTree(rng.uniform(0.0, 1.0, (150, 2))).query_pairs(rng.uniform(0.05, 0.3), output_type="ndarray")
+    edges = _check_conflicts(np.concatenate([same, overlaps]), 150)
+    cliques = _clique_cover(edges, 150)
+    adjacent = np.zeros((150, 150), dtype=bool)
+    adjacent[edges[:, 0], edges[:, 1]] = adjacent[edges[:, 1], edges[:, 0]] = True
+    covered = np.zeros_like(adjacent)
+    for clique in cliques:
+        block = adjacent[np.ix_(clique, clique)]
+        assert block.sum() == len(clique) * (len(clique) - 1)  # every pair of a clique conflicts
+        covered[np.ix_(clique, clique)] = True
+    assert np.all(covered[adjacent])
+    slow = _clique_cover_sets(edges, 150)  # the path for graphs too large for dense rows
+    assert len(slow) == len(cliques) and all(np.array_equal(a, b) for a, b in zip(slow, cliques))
+
+
 def test_time_limited_milp_falls_back_and_stays_feasible():
     rng = np.random.default_rng(11)
     n = 300

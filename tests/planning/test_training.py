@@ -279,3 +279,24 @@ def test_training_learns_a_separable_rule():
     assert classifier.metadata["best_epoch"] == 1 + int(np.argmax([r["accuracy"] for r in records]))
     with pytest.raises(InputError, match="both labels"):
         train_classifier(train.subset(train.labels == 1), features=FeatureConfig(grid_points=16))
+
+
+def test_shift_augmentation_moves_the_scene_by_whole_cells_with_edges_repeated():
+    torch = pytest.importorskip("torch", reason="training needs PyTorch (drystone[classifier])")
+    n = 12
+    z = torch.arange(n, dtype=torch.float32)
+    # Signed distance to a horizontal plane at node 5.5, on all three channels.
+    plane = (z - 5.5).view(1, 1, 1, 1, n).expand(4, 3, n, n, n).contiguous()
+    generator = torch.Generator().manual_seed(3)
+    for _ in range(10):
+        moved = training._augment(torch, plane, generator, shift_cells=2)
+        assert moved.shape == plane.shape
+        column = moved[0, 0, 0, 0]
+        offset = float(column[5] - plane[0, 0, 0, 0, 5])
+        assert offset in (-2.0, -1.0, 0.0, 1.0, 2.0)
+        # Inside, the same plane moved by whole cells; at the edge the last value is repeated.
+        inside = column[2:n - 2] - plane[0, 0, 0, 0, 2:n - 2]
+        assert torch.all(inside == offset)
+        assert torch.all(moved == column)  # the plane stays horizontal, the same on every channel
+    with pytest.raises(InputError, match="shift_cells"):
+        TrainingConfig(shift_cells=-1)

@@ -24,18 +24,20 @@ placeability logit; the others predict which labelling rule failed (auxiliary tr
 Measured (benchmarks/classifier.py, one loaded thread): features 17 ms + network 2.6 ms per
 candidate.
 
-The shipped model (trained on 10 generated walls, 1,605 candidates, labels of
-`drystone.planning.labels`; early stopping on 1 more wall) reaches 68.5 % accuracy on 3 held-out
-walls of unseen stones (466 candidates, 53.0 % placeable, so "always the majority class" scores
-53.0 %), precision 69.1 %, recall 73.3 %: short of the paper's 87 %, so the planner does not use
-it by default. What holds it back (networks trained on one rule's verdict alone, same walls):
-the room-for-adjacent-stones rule is learnt (auxiliary output 95-97 % right on the test walls,
-always passing 82-84 %); the top-slope rule only in part (84.5 % against 79.6 % for the majority
-class): its 5 deg limit sits at the mode of the candidates' top slopes (a fifth of them within
-3 deg of it), fine for the ~9 cm grid, and trained together with the other rules its output
-stays at chance; the running-joint rule is not learnt (82 % against 87 % for always passing):
-the joints of the course below are gaps of 2-25 cm in the M_r channel. The look-ahead is half
-noise (labels.py) and not learnt.
+The shipped model (trained on 41 generated walls, 6,963 candidates, labels of
+`drystone.planning.labels`, mirrors and whole-cell shifts as augmentation; early stopping on 5
+more walls) reaches 76.8 % accuracy on 11 held-out walls of unseen stones (2,165 candidates,
+52.0 % placeable, so "always the majority class" scores 52.0 %), precision 79.8 %, recall
+74.0 %. The model before it (10 walls, 1,605 candidates) scores 67.3 % on the same walls: more
+walls are what helped most. Still short of the paper's 87 %, and walls planned with it are not
+better yet (benchmarks/classifier.py, a 5 m wall, 2 iterations: 5 stones placed, 5 stable, 0.72 m
+high with it; 10 placed, 9 stable, 1.16 m without), so the planner does not use it by default. Where its errors lie (test walls): of the candidates that fail only the running-joint
+rule 26 % are called placeable, and of those that pass every rule and stand on stones (a lap
+of at least 0.1 m) only 20-43 % are, whatever the lap: the joints of the course below (gaps
+of 2-25 cm, ~9 cm grid) are not learnt. Of those that fail only the top-slope rule 21 % are
+called placeable; its 5 deg limit sits at the mode of the candidates' top slopes (within 1 deg
+of it: 44-67 % right, beyond 10 deg 90 %). The look-ahead is half noise (labels.py): of the
+candidates it alone fails, 73 % are called placeable.
 
 :func:`load_classifier` returns the callable `drystone.planning.planner.plan` takes; without a
 path it loads the model shipped in ``drystone/planning/models/``.

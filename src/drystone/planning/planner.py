@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -302,6 +302,7 @@ def _robust_subset(subset, fitness: np.ndarray, conflicts: np.ndarray, keep: np.
     rng = np.random.default_rng([config.seed, 5])
     verdict = np.zeros(len(keep), dtype=np.int8)  # 0 unchecked, 1 robust, -1 fragile
     weights = fitness.copy()
+    subset_config = config.subset
     for round_ in range(robust.rounds):
         new = subset.chosen[verdict[subset.chosen] == 0]
         if round_ > 0 and len(new) < robust.pool:
@@ -317,7 +318,11 @@ def _robust_subset(subset, fitness: np.ndarray, conflicts: np.ndarray, keep: np.
         if not (verdict[subset.chosen] == -1).any() or round_ == robust.rounds - 1:
             break
         weights[verdict == -1] = 0.0
-        subset = select_subset(weights, conflicts, config=config.subset)
+        if not subset.optimal:
+            # HiGHS ran out of its budget on this program; the next differs by a few weights and
+            # would too (12 rounds x 5 s on the planner benchmark): the heuristic alone.
+            subset_config = replace(config.subset, max_exact_candidates=0)
+        subset = select_subset(weights, conflicts, config=subset_config)
     world.close()
     chosen = subset.chosen[verdict[subset.chosen] == 1]
     return (_RobustSubset(chosen=chosen, method=subset.method, gap=subset.gap, checked=int((verdict == 1).sum())),

@@ -144,8 +144,9 @@ def candidate_conflicts(
     (i, j), i < j, sorted lexicographically.
 
     Candidates a and b intersect when a probe point of a (its low-resolution vertices and surface
-    samples, `SubsetConfig.probe_spacing_m`) lies deeper than the tolerance inside b's distance
-    field (signed distance to b's full mesh, b's stone frame), or the other way round. This is
+    samples, `SubsetConfig.probe_spacing_m`, and its centroid where that lies inside a) lies
+    deeper than the tolerance inside b's distance field (signed distance to b's full mesh, b's
+    stone frame), or the other way round. This is
     the paper's "physical intersection of the two candidate meshes" up to the probe spacing,
     with grid lookups instead of fast winding numbers. Pairs whose bounding spheres (centroid,
     farthest vertex) or world bounding boxes are apart are not tested.
@@ -188,11 +189,22 @@ def candidate_conflicts(
         apart = np.any((lower_w[near[:, 0]] > upper_w[near[:, 1]]) | (lower_w[near[:, 1]] > upper_w[near[:, 0]]), axis=1)
         near = near[~apart]
     if len(near):
-        # Test both directions: probes of a in b's field and of b in a's field; first with every
-        # 16th probe (most overlapping pairs show it there), then the rest with all of them.
-        # The answer is that of the full probe sets: a coarse hit is a hit of the full set.
+        # Test both directions: probes of a in b's field and of b in a's field. First a's centroid
+        # alone, where it lies inside a (crowded candidates sit inside each other), then every
+        # 16th probe (most other overlapping pairs show it there), then the rest with all of them.
+        # A hit of an earlier pass is a hit of the answer, so only the misses go on. On a
+        # freestanding-wall iteration's 2,619 survivors (1.08 M conflicts, the same with and
+        # without the centroid pass): 44 s without it, 21 s with it.
+        origin = np.zeros((1, 3))
+        tolerance = config.intersection_tolerance_m
+        centred = {s: origin for s in probes if float(stones[s].distance_field.sample(origin)[0][0]) < -tolerance}
         coarse = {s: p[::_COARSE_PROBE_STRIDE] for s, p in probes.items()}
         hit = np.zeros(len(near), dtype=bool)
+        has_centre = np.isin(stone_index, list(centred))
+        for first, second in ((0, 1), (1, 0)):
+            rest = np.flatnonzero(~hit & has_centre[near[:, first]])
+            hit[rest] = _probes_inside(stones, stone_index, T_world_stone, centred, boxes, near[rest, first],
+                                       near[rest, second], config)
         for probe_set in (coarse, probes):
             for first, second in ((0, 1), (1, 0)):
                 rest = np.flatnonzero(~hit)
@@ -442,10 +454,52 @@ def _adjacency(edges: np.ndarray, count: int):
 
 
 def _clique_cover(edges: np.ndarray, count: int) -> list[np.ndarray]:
-    """Cliques of the conflict graph covering every edge (greedy: grow each uncovered edge by
-    common neighbours, highest degree first). Isolated candidates belong to no clique."""
+    """Cliques of the conflict graph covering every edge (greedy: grow each uncovered edge, in the
+    edges' order, by common neighbours, highest degree first and the lowest index on ties).
+    Isolated candidates belong to no clique.
+
+    Dense boolean rows make each growth step one vector operation: the same cliques as growing
+    Python sets, which took 24 s on a freestanding-wall iteration's 2,619 survivors (1.08 M
+    conflicts, 213 cliques) and more than 20 min on the next one's. Past
+    ``_DENSE_CLIQUE_COVER_LIMIT`` candidates (n^2 bytes twice) the sets are used."""
     if len(edges) == 0:
         return []
+    if count > _DENSE_CLIQUE_COVER_LIMIT:
+        return _clique_cover_sets(edges, count)
+    adjacent = np.zeros((count, count), dtype=bool)
+    adjacent[edges[:, 0], edges[:, 1]] = True
+    adjacent[edges[:, 1], edges[:, 0]] = True
+    degree = adjacent.sum(axis=1)
+    uncovered = np.triu(adjacent, k=1)  # edge (i, j), i < j, not yet in a clique
+    cliques = []
+    for i in np.flatnonzero(uncovered.any(axis=1)):
+        row = uncovered[i]
+        while True:
+            found = np.flatnonzero(row)
+            if len(found) == 0:
+                break
+            j = int(found[0])
+            clique = [int(i), j]
+            common = adjacent[i] & adjacent[j]
+            while True:
+                members = np.flatnonzero(common)
+                if len(members) == 0:
+                    break
+                k = int(members[np.argmax(degree[members])])  # argmax: the first, the lowest index, on ties
+                clique.append(k)
+                common &= adjacent[k]
+            members = np.array(sorted(clique), dtype=np.int64)
+            uncovered[np.ix_(members, members)] = False
+            cliques.append(members)
+    return cliques
+
+
+_DENSE_CLIQUE_COVER_LIMIT = 12_000
+"""Candidates up to which `_clique_cover` works on dense boolean rows (two n x n arrays)."""
+
+
+def _clique_cover_sets(edges: np.ndarray, count: int) -> list[np.ndarray]:
+    """`_clique_cover` with Python sets (for graphs too large for dense rows; slow on dense graphs)."""
     neighbours = [set() for _ in range(count)]
     for i, j in edges.tolist():
         neighbours[i].add(j)
