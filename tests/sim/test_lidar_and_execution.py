@@ -57,3 +57,27 @@ def test_back_off_lifts_a_stone_out_of_the_one_below_until_it_is_clear():
                               lambda xy: np.zeros(len(xy)), config=ExecutionErrorConfig(clearance_m=0.005))
     assert moved == pytest.approx(0.055, abs=0.015)
     assert T_clear[2, 3] - 0.1 >= 0.2 + 0.005 - 0.02  # bottom above the top of the box, within the grid error
+
+
+def test_back_off_skips_only_obstacles_it_cannot_reach(monkeypatch):
+    from drystone.geometry.transforms import rotation_about_axis
+    from drystone.sim import execution
+
+    box = trimesh.creation.box(extents=(0.5, 0.5, 0.2))
+    field = distance_field_from_mesh(box.vertices, box.faces, spacing_m=0.02, margin_m=0.1)
+    tilted = rotation_about_axis(np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0), 0.6)
+    obstacles = [(field, make_transform(None, [0.0, 0.0, 0.1])),   # the stone starts 5 cm into this one
+                 (field, make_transform(tilted, [0.1, 0.0, 0.48])),  # and its way up runs into this one
+                 (field, make_transform(tilted, [2.0, 0.5, 0.3])), (field, make_transform(None, [-1.5, -1.5, 0.1]))]
+    stone = trimesh.creation.box(extents=(0.3, 0.3, 0.2)).subdivide()
+    T = make_transform(None, [0.0, 0.0, 0.25])
+    config = ExecutionErrorConfig(clearance_m=0.005, max_backoff_m=1.0)
+    kept = execution._reachable(stone.vertices + T[:3, 3], np.array([0.0, 0.0, 1.01]), obstacles, config.clearance_m)
+    assert len(kept) == 2
+    T_pruned, moved_pruned = back_off(stone.vertices, T, np.array([0.0, 0.0, 1.0]), obstacles, lambda xy: np.zeros(len(xy)),
+                                      config=config)
+    monkeypatch.setattr(execution, "_reachable", lambda points, sweep, obstacles, clearance: list(obstacles))
+    T_all, moved_all = back_off(stone.vertices, T, np.array([0.0, 0.0, 1.0]), obstacles, lambda xy: np.zeros(len(xy)),
+                                config=config)
+    assert moved_pruned == moved_all and np.array_equal(T_pruned, T_all)
+    assert moved_all > 0.3  # it had to pass the second box, not only leave the first

@@ -7,6 +7,7 @@ scene's once per planning iteration) and then interpolated, value and gradient t
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -50,6 +51,13 @@ class DistanceField:
     def upper(self) -> np.ndarray:
         """(3,) position of the last grid node."""
         return self.origin + self.spacing_m * (np.array(self.shape) - 1)
+
+    @functools.cached_property
+    def border_min_m(self) -> float:
+        """Smallest value on the grid's six border faces: outside the grid, :meth:`sample` is at
+        least this plus the distance to the grid box."""
+        v = self.values
+        return float(min(v[0].min(), v[-1].min(), v[:, 0].min(), v[:, -1].min(), v[:, :, 0].min(), v[:, :, -1].min()))
 
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance and its gradient at ``points``.

@@ -84,6 +84,8 @@ def back_off(
     direction = direction / np.linalg.norm(direction)
     T = np.array(T_world_stone, dtype=float)
     step = 0.01
+    obstacles = _reachable(transform_points(T, points_stone), direction * (config.max_backoff_m + step), obstacles,
+                           config.clearance_m)
     moved = 0.0
     while True:
         world = transform_points(T, points_stone)
@@ -96,3 +98,23 @@ def back_off(
             return T, moved
         T[:3, 3] += step * direction
         moved += step
+
+
+def _reachable(world_points: np.ndarray, sweep: np.ndarray, obstacles: Sequence[tuple[object, np.ndarray]],
+               clearance_m: float) -> list[tuple[object, np.ndarray]]:
+    """The obstacles that might come within ``clearance_m`` of the points as they move by up to
+    ``sweep``. Exact pruning: outside its grid a field samples at least its smallest border value
+    plus the distance to the grid box, and no point of the sweep comes nearer the box than the
+    sweep's bounding box comes to the box's world bounding box."""
+    low = world_points.min(axis=0) + np.minimum(sweep, 0.0)
+    high = world_points.max(axis=0) + np.maximum(sweep, 0.0)
+    kept = []
+    for field, T_world_obstacle in obstacles:
+        corners = np.array([[x, y, z] for x in (field.origin[0], field.upper[0]) for y in (field.origin[1], field.upper[1])
+                            for z in (field.origin[2], field.upper[2])])
+        box = transform_points(np.asarray(T_world_obstacle, dtype=float), corners)
+        gap = np.maximum(0.0, np.maximum(box.min(axis=0) - high, low - box.max(axis=0)))
+        separation = float(np.sqrt(gap @ gap))
+        if separation == 0.0 or separation + field.border_min_m < clearance_m:
+            kept.append((field, T_world_obstacle))
+    return kept
