@@ -8,7 +8,9 @@ import trimesh
 
 from drystone.errors import InputError
 from drystone.geometry.transforms import make_transform, rotation_about_axis
+from drystone.planning.executor import LocalExecutor
 from drystone.planning.subset import (
+    ConflictGraph,
     SubsetConfig,
     candidate_conflicts,
     candidate_fitness,
@@ -105,6 +107,19 @@ def test_conflicts_match_a_pairwise_loop_on_random_poses(boxes):
             slow.append([i, j])
     assert fast.tolist() == slow
     assert fast.dtype == np.int64 and np.all(fast[:, 0] < fast[:, 1])
+
+
+def test_conflicts_split_over_workers_are_the_same(boxes, monkeypatch):
+    from drystone.planning import subset
+
+    rng = np.random.default_rng(5)
+    n = 60
+    index = rng.integers(0, 4, n)
+    poses = np.array([_pose(*rng.uniform(0.0, 2.0, 2), z=0.15, yaw_deg=rng.uniform(0, 360)) for _ in range(n)])
+    alone = candidate_conflicts(boxes, index, poses)
+    monkeypatch.setattr(subset, "_PARALLEL_PAIRS", 1)
+    split = candidate_conflicts(boxes, index, poses, executor=LocalExecutor(2))
+    assert len(alone) > 100 and np.array_equal(alone, split)
 
 
 def test_conflict_input_is_checked(boxes):
@@ -212,6 +227,21 @@ def test_clique_cover_covers_every_conflict_with_true_cliques_either_way(seed):
     assert np.all(covered[adjacent])
     slow = _clique_cover_sets(edges, 150)  # the path for graphs too large for dense rows
     assert len(slow) == len(cliques) and all(np.array_equal(a, b) for a, b in zip(slow, cliques))
+
+
+def test_a_conflict_graph_solved_again_with_other_fitness_gives_the_arrays_answer():
+    rng = np.random.default_rng(12)
+    n = 200
+    conflicts = _random_graph(rng, n, density=0.03)
+    graph = ConflictGraph.from_conflicts(np.concatenate([conflicts, conflicts[:, ::-1]]), n)  # duplicates, either order
+    assert np.array_equal(graph.edges, conflicts)
+    for config in (SubsetConfig(), SubsetConfig(max_exact_candidates=0)):
+        for _ in range(3):
+            fitness = rng.uniform(0.0, 1.0, n)
+            again, fresh = select_subset(fitness, graph, config=config), select_subset(fitness, conflicts, config=config)
+            assert np.array_equal(again.chosen, fresh.chosen) and again.method == fresh.method
+    with pytest.raises(InputError, match="conflict graph has 200 candidates, the fitness 3"):
+        select_subset(np.ones(3), graph)
 
 
 def test_time_limited_milp_falls_back_and_stays_feasible():

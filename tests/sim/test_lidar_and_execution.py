@@ -81,3 +81,41 @@ def test_back_off_skips_only_obstacles_it_cannot_reach(monkeypatch):
                                 config=config)
     assert moved_pruned == moved_all and np.array_equal(T_pruned, T_all)
     assert moved_all > 0.3  # it had to pass the second box, not only leave the first
+
+
+def test_back_off_stops_at_the_first_centimetre_step_that_clears():
+    from drystone.geometry.distance_field import sample_together
+    from drystone.geometry.transforms import invert_transform, random_rotation, transform_points
+
+    rng = np.random.default_rng(3)
+    box = trimesh.creation.box(extents=(0.6, 0.4, 0.3))
+    field = distance_field_from_mesh(box.vertices, box.faces)
+    obstacles = [(field, make_transform(random_rotation(rng), rng.uniform([-0.6, -0.6, 0.0], [0.6, 0.6, 0.8]))) for _ in range(6)]
+    ground = lambda xy: 0.05 * np.sin(xy[:, 0])  # noqa: E731
+    config = ExecutionErrorConfig(clearance_m=0.005, max_backoff_m=0.6)
+    stone = box.subdivide().vertices
+
+    def clearance(T):
+        world = transform_points(T, stone)
+        worst = np.min(world[:, 2] - ground(world[:, :2]))
+        for f, T_obstacle in obstacles:
+            (distance, _), = sample_together((f,), transform_points(invert_transform(T_obstacle), world))
+            worst = min(worst, distance.min())
+        return worst
+
+    lengths = []
+    for _ in range(40):
+        T = make_transform(random_rotation(rng), rng.uniform([-0.6, -0.6, 0.0], [0.6, 0.6, 0.6]))
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        T_clear, moved = back_off(stone, T, direction, obstacles, ground, config=config)
+        steps = round(moved / 0.01)
+        assert np.allclose(T_clear[:3, 3], T[:3, 3] + steps * 0.01 * direction, atol=1e-9)
+        if moved < config.max_backoff_m - 1e-9:
+            assert clearance(T_clear) >= config.clearance_m
+        for k in range(steps):  # no earlier step was clear
+            T_k = T.copy()
+            T_k[:3, 3] += k * 0.01 * direction
+            assert clearance(T_k) < config.clearance_m
+        lengths.append(steps)
+    assert max(lengths) > 8 and min(lengths) == 0  # beyond one batch of tries, and some start clear

@@ -95,12 +95,13 @@ def check_candidates(
     workers: int = 1,
     executor: Executor | None = None,
     progress: Callable[[int, int], None] | None = None,
+    lift: Lift | None = None,
 ) -> list[DropResult]:
     """Drop each candidate (stone ``stones[stone_index[i]]`` at ``T_world_stone[i]``) in ``world``.
 
     The drops run on ``executor`` (default: ``workers`` local processes, each rebuilding the world
     from its inputs); the results are the same as in one process, in input order. ``progress``
-    gets (done, total).
+    gets (done, total). With ``lift``, each pose is first backed off by it, where the drop runs.
     """
     stone_index = np.asarray(stone_index, dtype=np.int64)
     T_world_stone = np.asarray(T_world_stone, dtype=float)
@@ -120,8 +121,11 @@ def check_candidates(
     chunks = [order[start:start + size] for start in range(0, count, size)]
     results: list[DropResult | None] = [None] * count
     done = 0
+    shared = dict(world=world, bodies=bodies)
+    if lift is not None:
+        shared.update(lift=lift, lift_points={i: stones[i].low_vertices for i in bodies})
     for chunk, chunk_results in zip(chunks, executor.map_shared(_drop_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
-                                                                  dict(world=world, bodies=bodies))):
+                                                                  shared)):
         for k, result in zip(chunk, chunk_results):
             results[k] = result
         done += len(chunk)
@@ -134,9 +138,28 @@ _DROP_CHUNK = 250
 """Drops sent to a worker at a time."""
 
 
-def _drop_chunk(job: tuple[np.ndarray, np.ndarray], *, world: PhysicsWorld, bodies: dict[int, RigidBody]) -> list[DropResult]:
+def _drop_chunk(job: tuple[np.ndarray, np.ndarray], *, world: PhysicsWorld, bodies: dict[int, RigidBody],
+                lift: Lift | None = None, lift_points: dict[int, np.ndarray] | None = None) -> list[DropResult]:
     stone_index, T_world_stone = job
+    if lift is not None:
+        T_world_stone = [lift(lift_points[int(i)], T) for i, T in zip(stone_index, T_world_stone)]
     return [world.drop(bodies[int(i)].with_pose(T)) for i, T in zip(stone_index, T_world_stone)]
+
+
+@dataclass(frozen=True)
+class Lift:
+    """`back_off` straight up, clear of a scene's ground and placed stones: what a release does
+    before its drop (`release_check`)."""
+
+    obstacles: list
+    """(distance field, T_world_obstacle) of each placed stone."""
+    ground: HeightField
+    config: ExecutionErrorConfig
+
+    def __call__(self, points: np.ndarray, T_world_stone: np.ndarray) -> np.ndarray:
+        T, _ = back_off(points, T_world_stone, np.array([0.0, 0.0, 1.0]), self.obstacles, self.ground.height_at,
+                        config=self.config)
+        return T
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -368,18 +391,16 @@ def release_check(
     failures = np.zeros(len(stone_index), dtype=np.int64)
     if len(stone_index) == 0 or config.releases == 0:
         return failures
-    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
-    obstacles = [(p.stone.distance_field, p.T_world_stone) for p in scene.placed]
+    lift = Lift(obstacles=[(p.stone.distance_field, p.T_world_stone) for p in scene.placed],
+                ground=HeightField.from_mesh(scene.ground_vertices, scene.ground_faces), config=config.execution)
 
     def release(which: np.ndarray, releases: int) -> None:
         poses = np.empty((len(which) * releases, 4, 4))
         for j, i in enumerate(which):
-            points = stones[int(stone_index[i])].low_vertices
             for k in range(releases):
-                T = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
-                poses[j * releases + k], _ = back_off(points, T, np.array([0.0, 0.0, 1.0]), obstacles, ground.height_at,
-                                                      config=config.execution)
-        drops = check_candidates(world, stones, np.repeat(stone_index[which], releases), poses, parts, executor=executor)
+                poses[j * releases + k] = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
+        drops = check_candidates(world, stones, np.repeat(stone_index[which], releases), poses, parts, executor=executor,
+                                 lift=lift)
         failures[which] += np.array([not d.survived for d in drops], dtype=bool).reshape(len(which), releases).sum(axis=1)
 
     release(np.arange(len(stone_index)), config.releases)

@@ -41,7 +41,7 @@ from drystone.planning.registration import RegistrationConfig, search_space, sto
 from drystone.planning.rim import Rim, RimConfig, find_rim
 from drystone.planning.scene import Scene
 from drystone.planning.seeding import SeedingConfig, seed_candidates
-from drystone.planning.subset import SubsetConfig, candidate_conflicts, candidate_fitness, select_subset
+from drystone.planning.subset import ConflictGraph, SubsetConfig, candidate_conflicts, candidate_fitness, select_subset
 from drystone.planning.wall import WallTarget
 from drystone.sim.physics import PhysicsConfig
 from drystone.stones.record import Stone
@@ -246,7 +246,9 @@ def plan(
     fitness = candidate_fitness(checked.rmse_m[keep], probability[placeable], checked.contacts[keep],
                                 checked.T_world_stone[keep, 2, 3], config=config.subset)
     candidates["candidate_fitness"][keep] = fitness
-    conflicts = candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset)
+    conflicts = ConflictGraph.from_conflicts(
+        candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset,
+                            executor=executor), len(keep))
     subset = select_subset(fitness, conflicts, config=config.subset)
     fragile = np.zeros(len(keep), dtype=bool)
     if config.robustness.releases:
@@ -291,7 +293,7 @@ class _RobustSubset:
     """Release-checked placements that passed."""
 
 
-def _robust_subset(subset, fitness: np.ndarray, conflicts: np.ndarray, keep: np.ndarray, checked, scene: Scene,
+def _robust_subset(subset, fitness: np.ndarray, conflicts: ConflictGraph, keep: np.ndarray, checked, scene: Scene,
                    inventory: list[Stone], parts: ConvexPartsCache, executor: Executor,
                    config: PlannerConfig) -> tuple[_RobustSubset, np.ndarray]:
     """The robustness rounds (PlannerConfig.robustness): check the newly chosen placements of the

@@ -223,19 +223,32 @@ def search_space(wall: WallTarget, scene: Scene, *, spacing_m: float = 0.05, mar
                                           sign_type=igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
     d_rigid, _, _, _ = igl.signed_distance(grid, np.asarray(scene.ground_vertices), np.asarray(scene.ground_faces),
                                            sign_type=igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    shape = tuple(counts)
+    d_rigid = d_rigid.reshape(shape)
+    grid = grid.reshape(*shape, 3)
     for placed in scene.placed:
         field_ = placed.stone.distance_field
-        T_stone_world = np.linalg.inv(placed.T_world_stone)
-        local = transform_points(T_stone_world, grid)
-        near = np.all((local >= field_.origin - margin_m) & (local <= field_.upper + margin_m), axis=1)
+        # Only the grid nodes inside the world box of the stone's field box (grown by the margin)
+        # can be near it: 1/50 of a 15 m wall's grid per stone, not all of it.
+        local_box = np.array([field_.origin - margin_m, field_.upper + margin_m])
+        corners = np.array([[local_box[i, 0], local_box[j, 1], local_box[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        world_box = transform_points(placed.T_world_stone, corners)
+        first = np.clip(np.floor((world_box.min(axis=0) - lower) / spacing_m).astype(int), 0, counts)
+        last = np.clip(np.ceil((world_box.max(axis=0) - lower) / spacing_m).astype(int) + 1, 0, counts)
+        if np.any(last <= first):
+            continue
+        block = tuple(slice(a, b) for a, b in zip(first, last))
+        local = transform_points(np.linalg.inv(placed.T_world_stone), grid[block].reshape(-1, 3))
+        near = np.all((local >= local_box[0]) & (local <= local_box[1]), axis=1)
         if near.any():
             values, _ = field_.sample(local[near])
-            d_rigid[near] = np.minimum(d_rigid[near], values)
-    shape = tuple(counts)
+            rigid_block = d_rigid[block].reshape(-1)
+            rigid_block[near] = np.minimum(rigid_block[near], values)
+            d_rigid[block] = rigid_block.reshape(d_rigid[block].shape)
     rigid_points = [transform_points(p.T_world_stone, p.stone.low_vertices) for p in scene.placed]
     return SearchSpace(
         wall=DistanceField(origin=lower, spacing_m=spacing_m, values=d_wall.reshape(shape)),
-        rigid=DistanceField(origin=lower, spacing_m=spacing_m, values=d_rigid.reshape(shape)),
+        rigid=DistanceField(origin=lower, spacing_m=spacing_m, values=d_rigid),
         rigid_points=np.concatenate(rigid_points) if rigid_points else np.zeros((0, 3)),
     )
 

@@ -19,6 +19,7 @@ meshes intersect. That is a maximum-weight independent set on the conflict graph
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ import numpy as np
 
 from drystone.errors import InputError
 from drystone.geometry.sampling import sample_surface, triangle_areas
+from drystone.planning.executor import Executor
 from drystone.stones.record import Stone
 
 METHODS = ("milp", "greedy")
@@ -136,6 +138,7 @@ def candidate_conflicts(
     T_world_stone: np.ndarray,
     *,
     config: SubsetConfig = SubsetConfig(),
+    executor: Executor | None = None,
 ) -> np.ndarray:
     """Incompatible pairs of candidates (Eq. 11): the same stone, or intersecting meshes.
 
@@ -149,7 +152,8 @@ def candidate_conflicts(
     stone frame), or the other way round. This is
     the paper's "physical intersection of the two candidate meshes" up to the probe spacing,
     with grid lookups instead of fast winding numbers. Pairs whose bounding spheres (centroid,
-    farthest vertex) or world bounding boxes are apart are not tested.
+    farthest vertex) or world bounding boxes are apart are not tested. With an ``executor`` of
+    several workers, many pairs are tested on them (the same answer).
     """
     stone_index, T_world_stone = _check_candidates(stones, stone_index, T_world_stone)
     count = len(stone_index)
@@ -189,33 +193,54 @@ def candidate_conflicts(
         apart = np.any((lower_w[near[:, 0]] > upper_w[near[:, 1]]) | (lower_w[near[:, 1]] > upper_w[near[:, 0]]), axis=1)
         near = near[~apart]
     if len(near):
-        # Test both directions: probes of a in b's field and of b in a's field. First a's centroid
-        # alone, where it lies inside a (crowded candidates sit inside each other), then every
-        # 16th probe (most other overlapping pairs show it there), then the rest with all of them.
-        # A hit of an earlier pass is a hit of the answer, so only the misses go on. On a
-        # freestanding-wall iteration's 2,619 survivors (1.08 M conflicts, the same with and
-        # without the centroid pass): 44 s without it, 21 s with it.
-        origin = np.zeros((1, 3))
-        tolerance = config.intersection_tolerance_m
-        centred = {s: origin for s in probes if float(stones[s].distance_field.sample(origin)[0][0]) < -tolerance}
-        coarse = {s: p[::_COARSE_PROBE_STRIDE] for s, p in probes.items()}
-        hit = np.zeros(len(near), dtype=bool)
-        has_centre = np.isin(stone_index, list(centred))
-        for first, second in ((0, 1), (1, 0)):
-            rest = np.flatnonzero(~hit & has_centre[near[:, first]])
-            hit[rest] = _probes_inside(stones, stone_index, T_world_stone, centred, boxes, near[rest, first],
-                                       near[rest, second], config)
-        for probe_set in (coarse, probes):
-            for first, second in ((0, 1), (1, 0)):
-                rest = np.flatnonzero(~hit)
-                hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probe_set, boxes, near[rest, first],
-                                           near[rest, second], config)
+        shared = dict(stones=stones, stone_index=stone_index, T_world_stone=T_world_stone, probes=probes, boxes=boxes,
+                      config=config)
+        workers = getattr(executor, "workers", 1) if executor is not None else 1
+        if workers > 1 and len(near) >= _PARALLEL_PAIRS:
+            parts = 2 * workers  # interleaved: crowded spots (runs of neighbouring pairs) are shared out
+            hit = np.empty(len(near), dtype=bool)
+            for k, part in enumerate(executor.map_shared(_intersecting, (near[k::parts] for k in range(parts)), shared)):
+                hit[k::parts] = part
+        else:
+            hit = _intersecting(near, **shared)
         pairs.append(near[hit])
 
     out = np.concatenate(pairs)
     out = np.sort(out, axis=1)
     out = np.unique(out, axis=0) if len(out) else out.reshape(0, 2)
     return out.astype(np.int64)
+
+
+def _intersecting(near: np.ndarray, *, stones: Sequence[Stone], stone_index: np.ndarray, T_world_stone: np.ndarray,
+                  probes: dict[int, np.ndarray], boxes: dict[int, np.ndarray], config: SubsetConfig) -> np.ndarray:
+    """(M,) bool: the pairs ``near`` (M, 2) whose candidates intersect (`candidate_conflicts`).
+    Pairs are independent: any split of them gives the same answers."""
+    # Test both directions: probes of a in b's field and of b in a's field. First a's centroid
+    # alone, where it lies inside a (crowded candidates sit inside each other), then every
+    # 16th probe (most other overlapping pairs show it there), then the rest with all of them.
+    # A hit of an earlier pass is a hit of the answer, so only the misses go on. On a
+    # freestanding-wall iteration's 2,619 survivors (1.08 M conflicts, the same with and
+    # without the centroid pass): 44 s without it, 21 s with it.
+    origin = np.zeros((1, 3))
+    tolerance = config.intersection_tolerance_m
+    centred = {s: origin for s in probes if float(stones[s].distance_field.sample(origin)[0][0]) < -tolerance}
+    coarse = {s: p[::_COARSE_PROBE_STRIDE] for s, p in probes.items()}
+    hit = np.zeros(len(near), dtype=bool)
+    has_centre = np.isin(stone_index, list(centred))
+    for first, second in ((0, 1), (1, 0)):
+        rest = np.flatnonzero(~hit & has_centre[near[:, first]])
+        hit[rest] = _probes_inside(stones, stone_index, T_world_stone, centred, boxes, near[rest, first],
+                                   near[rest, second], config)
+    for probe_set in (coarse, probes):
+        for first, second in ((0, 1), (1, 0)):
+            rest = np.flatnonzero(~hit)
+            hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probe_set, boxes, near[rest, first],
+                                       near[rest, second], config)
+    return hit
+
+
+_PARALLEL_PAIRS = 20_000
+"""Pairs to test from which `candidate_conflicts` splits them over the executor's workers."""
 
 
 def _check_candidates(stones: Sequence[Stone], stone_index: np.ndarray, T_world_stone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -373,12 +398,39 @@ def candidate_fitness(
 # --- selection (Eq. 10) --------------------------------------------------------------------------
 
 
-def select_subset(fitness: np.ndarray, conflicts: np.ndarray, *, config: SubsetConfig = SubsetConfig()) -> SubsetResult:
+@dataclass(frozen=True)
+class ConflictGraph:
+    """The conflict graph of ``count`` candidates, checked once, with its clique cover and
+    adjacency made when first needed: `select_subset` called again on the same conflicts with
+    other fitness (the planner's robustness rounds) does not redo them."""
+
+    count: int
+    edges: np.ndarray
+    """(E, 2) int64 unique pairs i < j."""
+
+    @classmethod
+    def from_conflicts(cls, conflicts: np.ndarray, count: int) -> ConflictGraph:
+        """conflicts: (E, 2) integer pairs of incompatible candidates, any order, duplicates allowed."""
+        return cls(count=int(count), edges=_check_conflicts(conflicts, int(count)))
+
+    @functools.cached_property
+    def cliques(self) -> list[np.ndarray]:
+        """The greedy clique cover of the edges (`_clique_cover`)."""
+        return _clique_cover(self.edges, self.count)
+
+    @functools.cached_property
+    def adjacency(self):
+        """(count, count) scipy CSR matrix, 1 for every conflict, both directions."""
+        return _adjacency(self.edges, self.count)
+
+
+def select_subset(fitness: np.ndarray, conflicts: np.ndarray | ConflictGraph, *,
+                  config: SubsetConfig = SubsetConfig()) -> SubsetResult:
     """The compatible subset of largest total fitness (Eq. 10): a maximum-weight independent set.
 
     fitness: (N,) finite values v_i (candidates with v_i <= 0 are never chosen);
     conflicts: (E, 2) integer pairs of incompatible candidates (from `candidate_conflicts`; any
-    order, duplicates allowed).
+    order, duplicates allowed), or their `ConflictGraph` (to solve the same graph again).
 
     Exact when N <= max_exact_candidates: a binary program, x_i = 1 if candidate i is chosen,
     maximise sum v_i x_i subject to sum_{i in K} x_i <= 1 for every clique K of a greedy clique
@@ -395,13 +447,18 @@ def select_subset(fitness: np.ndarray, conflicts: np.ndarray, *, config: SubsetC
         bad = np.flatnonzero(~np.isfinite(fitness))
         raise InputError(f"fitness must be finite, got {fitness[bad[0]]} at index {bad[0]} ({len(bad)} non-finite)")
     count = len(fitness)
-    edges = _check_conflicts(conflicts, count)
+    if isinstance(conflicts, ConflictGraph):
+        if conflicts.count != count:
+            raise InputError(f"the conflict graph has {conflicts.count} candidates, the fitness {count}")
+        graph = conflicts
+    else:
+        graph = ConflictGraph.from_conflicts(conflicts, count)
     if count == 0:
         return SubsetResult(chosen=np.zeros(0, dtype=np.int64), total_fitness=0.0, method="milp", gap=0.0,
                             upper_bound=0.0, optimal=True, solve_time_s=time.perf_counter() - start)
 
     weight = np.maximum(fitness, 0.0)  # a candidate of non-positive fitness never helps
-    cliques = _clique_cover(edges, count)
+    cliques = graph.cliques
     upper = float(weight.sum())
     best: np.ndarray | None = None
     optimal = False
@@ -416,7 +473,7 @@ def select_subset(fitness: np.ndarray, conflicts: np.ndarray, *, config: SubsetC
     else:
         lp_bound, lp_x = _lp_relaxation(weight, cliques, count)
         upper = min(upper, lp_bound)
-        chosen, method = _heuristic(weight, edges, count, rounds=config.local_search_rounds, lp_x=lp_x), "greedy"
+        chosen, method = _heuristic(weight, graph.adjacency, count, rounds=config.local_search_rounds, lp_x=lp_x), "greedy"
         if best is not None and weight[best].sum() > weight[chosen].sum():
             chosen, method = best, "milp"
     chosen = np.sort(chosen).astype(np.int64)
@@ -566,7 +623,7 @@ def _lp_relaxation(weight: np.ndarray, cliques: list[np.ndarray], count: int) ->
     return -float(result.fun), result.x
 
 
-def _heuristic(weight: np.ndarray, edges: np.ndarray, count: int, *, rounds: int,
+def _heuristic(weight: np.ndarray, adjacency, count: int, *, rounds: int,
                lp_x: np.ndarray | None = None) -> np.ndarray:
     """Greedy construction and local search for the maximum-weight independent set.
 
@@ -581,9 +638,9 @@ def _heuristic(weight: np.ndarray, edges: np.ndarray, count: int, *, rounds: int
     - (1,2)-swap: drop one chosen candidate u and add two or more unchosen ones whose only chosen
       neighbour was u and that do not conflict with each other, when their weight exceeds u's.
     After each move, candidates left without a chosen neighbour are added greedily.
-    Returns (K,) int64 indices of an independent set.
+    adjacency: the conflict graph's (`ConflictGraph.adjacency`). Returns (K,) int64 indices of
+    an independent set.
     """
-    adjacency = _adjacency(edges, count)
     indptr, indices = adjacency.indptr, adjacency.indices
     degree = np.diff(indptr)
     positive = weight > 0

@@ -86,18 +86,34 @@ def back_off(
     step = 0.01
     obstacles = _reachable(transform_points(T, points_stone), direction * (config.max_backoff_m + step), obstacles,
                            config.clearance_m)
+    to_obstacle = [invert_transform(T_world_obstacle) for _, T_world_obstacle in obstacles]
+    rotated = points_stone @ T[:3, :3].T  # transform_points without the translation, which the steps change
     moved = 0.0
     while True:
-        world = transform_points(T, points_stone)
-        worst = float(np.min(world[:, 2] - ground_height(world[:, :2])))
-        for field, T_world_obstacle in obstacles:
-            local = transform_points(invert_transform(T_world_obstacle), world)
-            (distance, _), = sample_together((field,), local)
-            worst = min(worst, float(distance.min()))
-        if worst >= config.clearance_m or moved >= config.max_backoff_m:
+        # The next _BATCH positions of the 1 cm steps at once (the last one where the longest
+        # move is reached), then the first that clears, as if they were tried one by one.
+        states = []
+        while len(states) < _BATCH:
+            states.append((T[:3, 3].copy(), moved))
+            if moved >= config.max_backoff_m:
+                break
+            T[:3, 3] += step * direction
+            moved += step
+        world = (rotated[None] + np.array([t for t, _ in states])[:, None, :]).reshape(-1, 3)
+        worst = (world[:, 2] - ground_height(world[:, :2])).reshape(len(states), -1).min(axis=1)
+        for (field, _), T_obstacle_world in zip(obstacles, to_obstacle):
+            (distance, _), = sample_together((field,), transform_points(T_obstacle_world, world))
+            worst = np.minimum(worst, distance.reshape(len(states), -1).min(axis=1))
+        clear = np.flatnonzero(worst >= config.clearance_m)
+        if len(clear) or states[-1][1] >= config.max_backoff_m:
+            translation, moved = states[int(clear[0])] if len(clear) else states[-1]
+            T[:3, 3] = translation
             return T, moved
-        T[:3, 3] += step * direction
-        moved += step
+
+
+_BATCH = 8
+"""Back-off positions tried at once: one lookup per obstacle for all of them, most stones clear
+within a few centimetres."""
 
 
 def _reachable(world_points: np.ndarray, sweep: np.ndarray, obstacles: Sequence[tuple[object, np.ndarray]],
