@@ -296,31 +296,34 @@ def _probes_inside(
 ) -> np.ndarray:
     """(M,) bool: some probe point of candidate a[k] lies deeper than the tolerance inside b[k].
 
-    Batched per stone whose field is sampled, in chunks of about _CHUNK_POINTS points; the probe
-    sets of the a's are padded to the same length by repeating their first point (a repeat does
-    not change "any point inside"). Only points inside b's bounding box (stone frame) are looked
-    up: the others are outside b.
+    Batched per (stone whose field is sampled, stone whose probes are moved), in chunks of about
+    _CHUNK_POINTS points: every pair of a batch moves the same probe set, with no padding (padding
+    every set to the longest, as this did before, cost 2.5x on the planner benchmark's 1,924
+    candidates: 33 s against 9 s, loaded). Only points inside b's bounding box (stone frame) are
+    looked up: the others are outside b.
     """
     out = np.zeros(len(a), dtype=bool)
     if len(a) == 0:
         return out
-    longest = max(len(p) for p in probes.values())
-    padded = {s: np.concatenate([p, np.repeat(p[:1], longest - len(p), axis=0)]) for s, p in probes.items()}
     # T_b_a = inv(T_world_b) T_world_a, for all pairs at once.
     R_wb, t_wb = T_world_stone[b, :3, :3], T_world_stone[b, :3, 3]
     R_wa, t_wa = T_world_stone[a, :3, :3], T_world_stone[a, :3, 3]
     R_ba = np.einsum("kji,kjl->kil", R_wb, R_wa)
     t_ba = np.einsum("kji,kj->ki", R_wb, t_wa - t_wb)
-    field_stone = stone_index[b]
-    step = max(1, _CHUNK_POINTS // longest)
-    for s in np.unique(field_stone):
-        lower, upper = boxes[int(s)]
-        field_ = stones[int(s)].distance_field
-        members = np.flatnonzero(field_stone == s)
-        for start in range(0, len(members), step):
-            group = members[start:start + step]
-            points_a = np.stack([padded[int(stone_index[a[k]])] for k in group])  # (G, P, 3) in a's frame
-            points_b = np.matmul(points_a, R_ba[group].transpose(0, 2, 1)) + t_ba[group, None, :]
+    field_stone, probe_stone = stone_index[b], stone_index[a]
+    order = np.lexsort((probe_stone, field_stone))
+    key = field_stone[order] * (len(stones) + 1) + probe_stone[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    for start, end in zip(starts, np.r_[starts[1:], len(order)]):
+        members = order[start:end]
+        s = int(field_stone[members[0]])
+        lower, upper = boxes[s]
+        field_ = stones[s].distance_field
+        points = probes[int(probe_stone[members[0]])]
+        step = max(1, _CHUNK_POINTS // len(points))
+        for first in range(0, len(members), step):
+            group = members[first:first + step]
+            points_b = np.matmul(points[None], R_ba[group].transpose(0, 2, 1)) + t_ba[group, None, :]  # (G, P, 3)
             near = np.all((points_b > lower) & (points_b < upper), axis=2)  # (G, P)
             if not near.any():
                 continue
