@@ -1,7 +1,8 @@
 """Placeability classifier benchmark: held-out accuracy, inference cost, and walls planned with and
 without it.
 
-    python benchmarks/classifier.py [--dataset DIR] [--model FILE] [--iterations 2] [--skip-walls]
+    python benchmarks/classifier.py [--dataset DIR] [--model FILE] [--iterations 2] [--inventory 10]
+                                    [--stone-seed 2024] [--skip-walls | --only-walls]
 
 1. Accuracy, precision and recall on the held-out walls of a dataset made by
    `drystone.planning.training.generate_dataset` (their stones were never seen in training; the
@@ -109,7 +110,7 @@ def walls(args) -> None:
     from drystone.sim.physics import RigidBody
     from drystone.sim.stones import StoneGeneratorConfig, generate_stones
 
-    generated = generate_stones(8 + args.inventory, seed=2024, config=StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.9)))
+    generated = generate_stones(8 + args.inventory, seed=args.stone_seed, config=StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.9)))
     stones = digitize_generated(generated, id_prefix="side", workers=1)
     wall = wall_from_design(WallDesign(name="side-by-side", path_xy_m=((0.0, 0.0), (5.0, 0.0)), height_m=2.0,
                                        mean_thickness_m=1.5, rake_deg=(3.0, 3.0)))
@@ -155,6 +156,7 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="model file (default: the shipped model)")
     parser.add_argument("--parts", default="/tmp/classifier-cache/parts", help="convex parts cache directory")
     parser.add_argument("--iterations", type=int, default=2)
+    parser.add_argument("--stone-seed", type=int, default=2024, help="seed of part 3's generated stones")
     parser.add_argument("--inventory", type=int, default=10)
     parser.add_argument("--seeds", type=int, default=1500)
     parser.add_argument("--top", type=int, default=250)
