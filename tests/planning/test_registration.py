@@ -37,6 +37,28 @@ def test_search_space_signs(space):
     np.testing.assert_allclose(normals[2], [0.0, 1.0, 0.0], atol=0.05)
 
 
+def test_the_rigid_field_is_the_ground_or_the_nearest_placed_stone_at_every_node(box):
+    # Each placed stone's field is sampled only on the grid block its box covers: the same field
+    # as sampling it at every node of the grid.
+    wall = wall_from_design(WallDesign(name="box", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=2.0, mean_thickness_m=1.5,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    poses = [make_transform(rotation_about_axis(np.array([0.0, 0.0, 1.0]), 0.7), [1.0, 0.2, 0.15]),
+             make_transform(rotation_about_axis(np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0), 0.5), [3.2, -0.4, 0.4])]
+    for T in poses:
+        scene = scene.with_stone(box, T)
+    rigid = search_space(wall, scene, spacing_m=0.1).rigid
+    nodes = np.stack(np.meshgrid(*[rigid.origin[i] + 0.1 * np.arange(rigid.shape[i]) for i in range(3)], indexing="ij"),
+                     axis=-1).reshape(-1, 3)
+    expected = nodes[:, 2] - 0.0  # the flat ground at z = 0: above is outside
+    for T in poses:
+        local = transform_points(np.linalg.inv(T), nodes)
+        near = np.all((local >= box.distance_field.origin - 0.5) & (local <= box.distance_field.upper + 0.5), axis=1)
+        expected[near] = np.minimum(expected[near], box.distance_field.sample(local[near])[0])
+    np.testing.assert_allclose(rigid.values.reshape(-1), expected, atol=1e-5)
+    assert (rigid.values < 0).sum() > (nodes[:, 2] < 0).sum()  # the stones are in it
+
+
 def test_ticr_lands_a_hovering_box_on_the_plane(space, box):
     T0 = make_transform(np.eye(3), [2.0, 0.0, 0.25])  # 10 cm above the ground
     result = register(box, T0, space, method="ticr")

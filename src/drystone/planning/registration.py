@@ -229,7 +229,7 @@ def search_space(wall: WallTarget, scene: Scene, *, spacing_m: float = 0.05, mar
     for placed in scene.placed:
         field_ = placed.stone.distance_field
         # Only the grid nodes inside the world box of the stone's field box (grown by the margin)
-        # can be near it: 1/50 of a 15 m wall's grid per stone, not all of it.
+        # can be near it: a block of about the stone's size, not the whole wall's grid.
         local_box = np.array([field_.origin - margin_m, field_.upper + margin_m])
         corners = np.array([[local_box[i, 0], local_box[j, 1], local_box[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         world_box = transform_points(placed.T_world_stone, corners)
