@@ -53,6 +53,12 @@ class DistanceField:
         return self.origin + self.spacing_m * (np.array(self.shape) - 1)
 
     @functools.cached_property
+    def box_corners(self) -> np.ndarray:
+        """(8, 3) corners of the grid box, in the field's frame."""
+        lower, upper = self.origin, self.upper
+        return np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in (lower[2], upper[2])])
+
+    @functools.cached_property
     def border_min_m(self) -> float:
         """Smallest value on the grid's six border faces: outside the grid, :meth:`sample` is at
         least this plus the distance to the grid box."""

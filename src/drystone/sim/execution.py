@@ -126,9 +126,7 @@ def _reachable(world_points: np.ndarray, sweep: np.ndarray, obstacles: Sequence[
     high = world_points.max(axis=0) + np.maximum(sweep, 0.0)
     kept = []
     for field, T_world_obstacle in obstacles:
-        corners = np.array([[x, y, z] for x in (field.origin[0], field.upper[0]) for y in (field.origin[1], field.upper[1])
-                            for z in (field.origin[2], field.upper[2])])
-        box = transform_points(np.asarray(T_world_obstacle, dtype=float), corners)
+        box = transform_points(np.asarray(T_world_obstacle, dtype=float), field.box_corners)
         gap = np.maximum(0.0, np.maximum(box.min(axis=0) - high, low - box.max(axis=0)))
         separation = float(np.sqrt(gap @ gap))
         if separation == 0.0 or separation + field.border_min_m < clearance_m:
