@@ -231,15 +231,17 @@ def test_clique_cover_covers_every_conflict_with_true_cliques_either_way(seed):
 
 def test_a_conflict_graph_solved_again_with_other_fitness_gives_the_arrays_answer():
     rng = np.random.default_rng(12)
-    n = 200
-    conflicts = _random_graph(rng, n, density=0.03)
-    graph = ConflictGraph.from_conflicts(np.concatenate([conflicts, conflicts[:, ::-1]]), n)  # duplicates, either order
-    assert np.array_equal(graph.edges, conflicts)
-    for config in (SubsetConfig(), SubsetConfig(max_exact_candidates=0)):
+    # The exact program on a graph it solves at once (a time-limited solve could stop at another
+    # incumbent on a loaded machine), the heuristic on a larger one.
+    for n, config in ((60, SubsetConfig()), (200, SubsetConfig(max_exact_candidates=0))):
+        conflicts = _random_graph(rng, n, density=0.06 if n == 60 else 0.03)
+        graph = ConflictGraph.from_conflicts(np.concatenate([conflicts, conflicts[:, ::-1]]), n)  # duplicates, either order
+        assert np.array_equal(graph.edges, conflicts)
         for _ in range(3):
             fitness = rng.uniform(0.0, 1.0, n)
             again, fresh = select_subset(fitness, graph, config=config), select_subset(fitness, conflicts, config=config)
             assert np.array_equal(again.chosen, fresh.chosen) and again.method == fresh.method
+            assert again.optimal == fresh.optimal == (n == 60)
     with pytest.raises(InputError, match="conflict graph has 200 candidates, the fitness 3"):
         select_subset(np.ones(3), graph)
 
