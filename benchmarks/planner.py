@@ -1,6 +1,7 @@
 """Planner benchmark: one full planner iteration on a 15 m straight wall.
 
     python benchmarks/planner.py [--stones 40] [--course 24] [--workers 2] [--seeds 20000] [--top 5000]
+                                 [--spread-seeds] [--top-per-stone]
 
 A 15 m straight freestanding wall (the paper's section: 1.7 m mean thickness, 3 deg batter) with a
 partially built first course of ``--course`` generated stones, and ``--stones`` other generated
@@ -29,6 +30,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20_000)
     parser.add_argument("--top", type=int, default=5_000)
     parser.add_argument("--releases", type=int, default=None, help="robustness check releases (0: off; default: the config's)")
+    parser.add_argument("--spread-seeds", action="store_true",
+                        help="seed every socket of the rim (SeedingConfig.spread_over_frames, 60 frame correspondences; "
+                             "the construction loop's default, BuildConfig.spread_seeds)")
+    parser.add_argument("--top-per-stone", action="store_true",
+                        help="n_top shared over the stones instead of the paper's one ranking (PlannerConfig.top_per_stone)")
     args = parser.parse_args()
 
     from drystone.construction.inventory import digitize_generated
@@ -55,7 +61,9 @@ def main() -> None:
     print(f"setup {time.perf_counter() - start:.0f} s: a course of {len(scene.placed)} stones on a 15 m wall, "
           f"{len(inventory)} stones in the inventory, convex parts made (once per stone, not part of an iteration)")
 
-    config = PlannerConfig(seeding=SeedingConfig(max_seeds=args.seeds), top=args.top)
+    seeding = SeedingConfig(max_seeds=args.seeds, frame_correspondences=60 if args.spread_seeds else 0,
+                            spread_over_frames=args.spread_seeds)
+    config = PlannerConfig(seeding=seeding, top=args.top, top_per_stone=args.top_per_stone)
     if args.releases is not None:
         config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, releases=args.releases))
     start = time.perf_counter()

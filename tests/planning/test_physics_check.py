@@ -5,7 +5,14 @@ import pytest
 import trimesh
 
 from drystone.geometry.transforms import make_transform, rotation_about_axis
-from drystone.planning.physics_check import ConvexPartsCache, check_candidates, physics_world, register_and_check
+from drystone.planning.physics_check import (
+    ConvexPartsCache,
+    check_candidates,
+    physics_world,
+    register_and_check,
+    stone_shares,
+    top_per_stone,
+)
 from drystone.planning.registration import search_space
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallDesign, wall_from_design
@@ -29,6 +36,31 @@ def _poses():
         make_transform(np.eye(3), [2.0, 0.0, 0.45]),  # 30 cm up: falls
         make_transform(rotation_about_axis([1.0, 0.0, 0.0], np.radians(20.0)), [1.0, 0.0, 0.30]),  # tilted, hovering
     ])
+
+
+def test_stone_shares_are_max_min_fair_and_fill_the_budget():
+    """Water filling: the budget is used up to what the stones offer, no stone gets more than it
+    offers, and a stone held below what it offers has at least any other's share less one."""
+    rng = np.random.default_rng(0)
+    assert list(stone_shares(np.array([10, 2, 50, 0, 7]), 20)) == [6, 2, 6, 0, 6]
+    for _ in range(500):
+        counts = rng.integers(0, 40, rng.integers(1, 9))
+        top = int(rng.integers(1, 150))
+        share = stone_shares(counts, top)
+        assert share.sum() == min(top, counts.sum()) and np.all((share >= 0) & (share <= counts))
+        held = share < counts
+        if held.any():
+            assert share[held].min() >= share.max() - 1
+
+
+def test_the_top_per_stone_takes_each_stones_best_where_one_ranking_would_take_one_stone():
+    """Stone 0's 10 candidates all rank before stone 1's 10: the global top 10 would be stone 0's
+    alone; shared, each stone gets 5, its own best 5, in the ranking's order."""
+    ranked = np.arange(20)[::-1]  # candidate 19 best
+    stone_of = np.where(ranked >= 10, 0, 1)
+    chosen = top_per_stone(ranked, stone_of, 10, 2)
+    assert list(chosen) == [19, 18, 17, 16, 15, 9, 8, 7, 6, 5]
+    assert list(top_per_stone(ranked, stone_of, 30, 2)) == list(ranked)
 
 
 def test_a_resting_box_survives_and_a_hovering_one_does_not(setting):

@@ -166,6 +166,21 @@ def test_early_drop_stops_only_the_worse_candidates_and_leaves_the_others_unchan
         register_batch([box], np.zeros(1, dtype=np.int64), poses[:1], space, keep_fraction=0.0)
 
 
+def test_early_drops_with_a_fraction_per_stone_rank_each_stone_among_its_own(space, box):
+    """Two stones (the same box under two indices), 8 candidates each: the first keeps every
+    candidate (fraction 1), the second only its best (1/8), counted among its own 8."""
+    rng = np.random.default_rng(3)
+    poses = np.array([make_transform(rotation_about_axis([1.0, 0.0, 0.0], np.radians(rng.uniform(-25, 25))),
+                                     [rng.uniform(0.8, 3.2), rng.uniform(-0.3, 0.3), rng.uniform(0.3, 0.9)]) for _ in range(8)])
+    stone_index = np.repeat([0, 1], 8)
+    both = np.concatenate([poses, poses])
+    full = register_batch([box, box], stone_index, both, space)
+    some = register_batch([box, box], stone_index, both, space, keep_fraction=np.array([1.0, 0.125]))
+    dropped = some.stop_reason == STOP_REASONS.index("dropped")
+    assert not dropped[:8].any() and 0 < dropped[8:].sum() <= 7
+    np.testing.assert_allclose(some.T_world_stone[~dropped], full.T_world_stone[~dropped], atol=1e-9)
+
+
 def test_a_stone_seeded_deep_between_two_others_is_lifted_out_not_left_stuck(box):
     """Four placed boxes around a 0.4 m x 0.4 m pit; the 0.6 m x 0.5 m box is seeded down into it,
     sunk into all four. No sideways motion or turn gets it out of all of them: it is lifted once

@@ -109,6 +109,33 @@ def test_conflicts_match_a_pairwise_loop_on_random_poses(boxes):
     assert fast.dtype == np.int64 and np.all(fast[:, 0] < fast[:, 1])
 
 
+def test_conflicts_by_probe_clusters_are_those_of_every_probe(boxes, monkeypatch):
+    """The cluster certificate (a cluster's centre far enough outside b's field) skips lookups,
+    never a hit: on crowded random poses, turned about every axis, and on pairs set face to face
+    with overlaps around the tolerance, the conflicts are those of probing every point."""
+    from drystone.planning import subset
+
+    rng = np.random.default_rng(6)
+    n = 50
+    index = rng.integers(0, 4, n)
+    poses = [make_transform(rotation_about_axis(rng.normal(size=3), rng.uniform(0, np.pi)), rng.uniform(0.0, 1.6, 3))
+             for _ in range(n)]
+    tolerance = SubsetConfig().intersection_tolerance_m
+    for k in range(20):  # box a beside box b along x, overlapping by -2 to 2 tolerances
+        overlap = rng.uniform(-2.0, 2.0) * tolerance
+        poses += [_pose(5.0, 2.0 * k), _pose(5.6 - overlap, 2.0 * k)]
+        index = np.r_[index, 0, 1]
+    poses = np.array(poses)
+    probes = {s: subset._probe_points(boxes[s], SubsetConfig()) for s in range(4)}
+    assert min(len(p) for p in probes.values()) >= subset._CLUSTERED_PROBES  # the clusters are used
+    clustered = candidate_conflicts(boxes, index, poses)
+    monkeypatch.setattr(subset, "_CLUSTERED_PROBES", 10**9)
+    every = candidate_conflicts(boxes, index, poses)
+    assert len(every) > 100 and np.array_equal(clustered, every)
+    face_to_face = {(n + 2 * k, n + 2 * k + 1) for k in range(20)}
+    assert 0 < len(face_to_face & set(map(tuple, every.tolist()))) < 20
+
+
 def test_conflicts_split_over_workers_are_the_same(boxes, monkeypatch):
     from drystone.planning import subset
 

@@ -119,6 +119,13 @@ class BuildConfig:
     planner_top: int = 5_000
     """n_top sent to the physics check (paper ~5x10^3)."""
     planner_passes: int = 2
+    spread_seeds: bool = True
+    """Seed every socket of the rim (SeedingConfig.spread_over_frames, with 60 frame
+    correspondences) instead of the paper's n closest descriptor pairs overall. On the
+    freestanding benchmark (10 m) after 37 stones, 71 % of the paper's 17,669 seeds lay on the
+    last metre of the wall and none between 3 and 5 m, where the rim lay on bare ground: 8 planner
+    iterations had placed stones only near the two ends (descriptor hubness, see
+    SeedingConfig.frame_correspondences)."""
     execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
     simulated_scan: bool = True
     """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""
@@ -212,7 +219,9 @@ class BuildConfig:
         # and fails a release where the supervisor would take the stone out
         robustness = RobustnessConfig(execution=self.execution, fail_distance_m=self.fell_distance_m,
                                       fail_rotation_deg=self.settled_badly_deg)
-        return PlannerConfig(seeding=SeedingConfig(max_seeds=self.planner_seeds), top=self.planner_top,
+        seeding = SeedingConfig(max_seeds=self.planner_seeds, frame_correspondences=60 if self.spread_seeds else 0,
+                                spread_over_frames=self.spread_seeds)
+        return PlannerConfig(seeding=seeding, top=self.planner_top,
                              passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed, robustness=robustness)
 
 

@@ -7,8 +7,10 @@ a static world once per planning iteration; each candidate is dropped at its reg
 Convex parts are made once per stone (coacd, about 1 s a stone) and cached by stone id.
 
 The sequence (:func:`register_and_check`): register every seed by TICR, sort by foot-point RMSE,
-drop the top n_top; then, for the second pass, register again the dropped candidates that moved,
-starting from where the physics left them (the stone's own way toward rest), and drop those
+drop the top n_top (or shared fairly over the stones, :func:`stone_shares`, so that no stone's
+candidates are crowded out of the physics budget by another's: PlannerConfig.top_per_stone);
+then, for the second pass, register again the dropped candidates that moved, starting from
+where the physics left them (the stone's own way toward rest), and drop those
 again. A candidate survives if either pass's drop survived.
 
 The robustness check (:func:`release_check`, not in the paper): a placement the physics check
@@ -199,6 +201,7 @@ def register_and_check(
     *,
     top: int = 5_000,
     passes: int = 2,
+    per_stone: bool = False,
     config: RegistrationConfig = RegistrationConfig(),
     samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     workers: int = 1,
@@ -206,7 +209,9 @@ def register_and_check(
     progress: Callable[[str, int, int], None] | None = None,
 ) -> CheckedCandidates:
     """TICR on every seed, the top ``top`` by RMSE through physics, repeated ``passes`` times
-    (module docstring). ``progress`` gets (stage, done, total)."""
+    (module docstring). ``per_stone``: the top ``top`` shared over the stones
+    (:func:`stone_shares`), each stone's best by RMSE; False: the paper's one ranking. ``progress``
+    gets (stage, done, total)."""
     if passes not in (1, 2):
         raise InputError(f"passes must be 1 or 2, got {passes}")
     if top < 1:
@@ -217,11 +222,17 @@ def register_and_check(
 
     stone_index = np.asarray(stone_index, dtype=np.int64)
     executor = executor if executor is not None else LocalExecutor(workers)
-    keep = min(1.0, top / max(1, len(stone_index)))  # only the top n_top are wanted (RegistrationConfig.early_drops)
+    # Only the top n_top are wanted: the clearly worse stop early (RegistrationConfig.early_drops).
+    if per_stone:
+        seeds_per_stone = np.bincount(stone_index, minlength=len(stones))
+        keep = np.maximum(1, stone_shares(seeds_per_stone, top)) / np.maximum(1, seeds_per_stone)
+    else:
+        keep = min(1.0, top / max(1, len(stone_index)))
     first = register_batch(stones, stone_index, T_world_stone, space, config=config, samples=samples, executor=executor,
                            keep_fraction=keep, progress=report("registration 1"))
     ranked = first.ranked()
-    chosen = ranked[np.isfinite(first.rmse_m[ranked])][:top]
+    ranked = ranked[np.isfinite(first.rmse_m[ranked])]
+    chosen = top_per_stone(ranked, stone_index[ranked], top, len(stones)) if per_stone else ranked[:top]
     poses = first.T_world_stone[chosen]
     rmse = first.rmse_m[chosen]
     contacts = first.contacts[chosen]
@@ -248,6 +259,41 @@ def register_and_check(
                 drops[k] = d
     return CheckedCandidates(seed_index=chosen, stone_index=stone_index[chosen], T_world_stone=poses, rmse_m=rmse,
                              contacts=contacts, penetration_m=penetration, survived=survived, passes=pass_of, drops=tuple(drops))
+
+
+def stone_shares(counts: np.ndarray, top: int) -> np.ndarray:
+    """(S,) int: how many of ``top`` places each stone gets when stone s offers ``counts[s]``
+    candidates: the max-min fair share (water filling). Every stone gets min(count, c) for the
+    largest c that fits, and the places left over go one each to the first stones that have more
+    (a stone with fewer than its share leaves the rest to the others). Sums to min(top, sum)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.sum() <= top:
+        return counts.copy()
+    low, high = 0, int(counts.max())  # the largest level c with sum(min(counts, c)) <= top: bisect
+    while high - low > 1:
+        mid = (low + high) // 2
+        low, high = (mid, high) if np.minimum(counts, mid).sum() <= top else (low, mid)
+    share = np.minimum(counts, low)
+    extra = np.flatnonzero(counts > low)[: top - int(share.sum())]
+    share[extra] += 1
+    return share
+
+
+def top_per_stone(ranked: np.ndarray, stone_of_ranked: np.ndarray, top: int, stones: int) -> np.ndarray:
+    """The ``top`` of the ranked candidates (``ranked``, best first, of stones
+    ``stone_of_ranked``) with each stone's places given by :func:`stone_shares`: each stone's
+    best, in the order of the ranking; ``top`` of them whenever that many are ranked."""
+    ranked = np.asarray(ranked, dtype=np.int64)
+    stone_of_ranked = np.asarray(stone_of_ranked, dtype=np.int64)
+    if len(ranked) <= top:
+        return ranked
+    # rank of each candidate among its stone's, best 0
+    order = np.argsort(stone_of_ranked, kind="stable")
+    starts = np.searchsorted(stone_of_ranked[order], stone_of_ranked[order])
+    within = np.empty(len(ranked), dtype=np.int64)
+    within[order] = np.arange(len(ranked)) - starts
+    share = stone_shares(np.bincount(stone_of_ranked, minlength=stones), top)
+    return ranked[within < share[stone_of_ranked]]
 
 
 @dataclass(frozen=True, kw_only=True)

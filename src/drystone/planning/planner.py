@@ -4,8 +4,9 @@ compatible placements to build next (paper, "Geometric planning", Fig. 8).
 Stages, each timed, each rejected candidate keeping the stage and the reason that rejected it:
 
 1. the rim and seeding (Eq. 1-6): up to n = 2x10^4 seeded poses;
-2. TICR registration of every seed, sorted by foot-point RMSE, the top n_top = 5x10^3 dropped in
-   the physics engine, the sequence run twice (Eq. 7-9, paper S6);
+2. TICR registration of every seed, sorted by foot-point RMSE, the top n_top = 5x10^3 (or
+   shared over the stones, PlannerConfig.top_per_stone) dropped in the physics engine, the
+   sequence run twice (Eq. 7-9, paper S6);
 3. classification of the survivors (the placeability classifier, when one is given: a callable
    from candidates to probabilities; without one every survivor has probability 1);
 4. the compatible subset of largest total fitness (Eq. 10-11), then the robustness check (not in
@@ -71,6 +72,18 @@ class PlannerConfig:
     """The robustness check of the chosen placements (not in the paper; ``releases=0`` turns it off)."""
     top: int = 5_000
     """n_top: registered candidates sent to the physics check (paper)."""
+    top_per_stone: bool = False
+    """n_top shared fairly over the stones, each stone's best by RMSE (physics_check.stone_shares),
+    instead of the paper's one ranking by RMSE. Off by default. In the freestanding build with
+    the paper's seeding (35 stones placed, 20 in the inventory) the stones over 850 kg had
+    472-2,766 seeds each but about 81 in the top 5,000 and 12 survivors, against about 340 and 98
+    for those of 400-850 kg. But their seeds lay at the wall's ends (SeedingConfig.
+    frame_correspondences); with the seeds spread over the rim (the construction loop's default)
+    the one ranking gave them their part: of one iteration's 20,000 seeds registered to the end,
+    2,851 of the top 5,000 were of stones over 850 kg with the one ranking and 3,081 with the
+    shares (1,089 against 1,135 in equilibrium). On the planner benchmark the shares raised the
+    survivors from 1,924 to 2,384 and the subset stage from 34 s to 59 s (195 s against 167 s in
+    all, quiet), with 29 placements against 30."""
     passes: int = 2
     """Registration-plus-physics passes per planner iteration (paper, S6)."""
     min_probability: float = 0.5
@@ -211,8 +224,8 @@ def plan(
     world = physics_world(scene, parts, config=config.physics)
     samples = [stone_samples(s, config=config.registration) for s in inventory]
     checked = register_and_check(inventory, seeds.stone_index, seeds.T_world_stone, space, world, parts, top=config.top,
-                                 passes=config.passes, config=config.registration, samples=samples, executor=executor,
-                                 progress=progress)
+                                 per_stone=config.top_per_stone, passes=config.passes, config=config.registration,
+                                 samples=samples, executor=executor, progress=progress)
     timings["registration and physics"] = time.perf_counter() - start
     counts["physics-checked"] = len(checked)
     rejection[checked.seed_index] = np.where(checked.penetration_m > config.max_penetration_m, REJECTIONS.index("penetrating"),

@@ -350,7 +350,7 @@ def register_batch(
     samples: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     workers: int = 1,
     executor: Executor | None = None,
-    keep_fraction: float = 1.0,
+    keep_fraction: float | np.ndarray = 1.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> RegistrationBatch:
     """Register many candidates: stone ``stones[stone_index[i]]`` from pose ``T_world_stone[i]``.
@@ -368,7 +368,8 @@ def register_batch(
         executor: where the batches run (:mod:`drystone.planning.executor`).
         keep_fraction: in (0, 1]: only this best fraction is wanted (the caller keeps the top
             n_top by RMSE): at ``config.early_drops`` the clearly worse ones stop ("dropped"; the
-            paper registers every seed to the end). 1: none is dropped.
+            paper registers every seed to the end). 1: none is dropped. A (len(stones),) array:
+            each stone's own fraction, its candidates ranked among themselves.
         progress: called with (candidates done, total) after each batch.
 
     Returns:
@@ -386,8 +387,9 @@ def register_batch(
         raise InputError(f"samples must hold one (points, normals) pair per stone ({len(stones)}), got {len(samples)}")
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
-    if not 0.0 < keep_fraction <= 1.0:
-        raise InputError(f"keep_fraction must lie in (0, 1], got {keep_fraction}")
+    keep_fraction = np.broadcast_to(np.asarray(keep_fraction, dtype=float), (len(stones),))
+    if np.any(~(keep_fraction > 0.0) | (keep_fraction > 1.0)):
+        raise InputError(f"keep_fraction must lie in (0, 1], got values in [{keep_fraction.min()}, {keep_fraction.max()}]")
     count = len(stone_index)
     if samples is None:
         used = set(np.unique(stone_index).tolist())
@@ -827,7 +829,7 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
 
 
 def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory, space: SearchSpace, ticr: bool,
-                    config: RegistrationConfig, keep_fraction: float = 1.0) -> dict[str, np.ndarray]:
+                    config: RegistrationConfig, keep_fraction: np.ndarray | float = 1.0) -> dict[str, np.ndarray]:
     """Register one batch of candidates: ``job`` = (B,) stones of ``inventory`` and (B, 4, 4) seed poses.
 
     Coarse to fine (ARCHITECTURE.md): each candidate iterates on the first
@@ -862,6 +864,14 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     best_rmse = np.full(batch, np.inf)
     best_iteration = np.zeros(batch, dtype=np.int64)
     shared = dict(stone_index=stone_index, inventory=inventory, space=space, tree=tree, radius=radius, ticr=ticr, config=config)
+    # The early drops rank the batch as a whole, or each stone's candidates among themselves when
+    # the stones have their own fractions (physics_check.stone_shares).
+    fraction = np.broadcast_to(np.asarray(keep_fraction, dtype=float), (len(inventory.length_scale_m),))
+    if np.all(fraction == fraction[0]):
+        drop_groups, drop_fraction = [np.arange(batch)], [float(fraction[0])]
+    else:
+        drop_groups = [np.flatnonzero(stone_index == s) for s in np.unique(stone_index)]
+        drop_fraction = [float(fraction[stone_index[g[0]]]) for g in drop_groups]
 
     for iteration in range(1, config.max_iterations + 1):
         idx = np.flatnonzero(active)
@@ -935,11 +945,16 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             active[idx[stuck]] = False
             reason[idx[stuck]] = STOP_REASONS.index("stuck")
         margin = dict(config.early_drops).get(iteration)
-        if margin is not None and keep_fraction * margin < 1.0:
+        if margin is not None and np.any(fraction * margin < 1.0):
             score = last_rmse + np.where(state.penetration > _RANK_PENETRATION_M, 1e3, 0.0)  # as RegistrationBatch.ranked
-            keep = max(1, int(np.ceil(keep_fraction * margin * batch)))
-            threshold = np.partition(score, keep - 1)[keep - 1]
-            dropped = active & (score > threshold)
+            dropped = np.zeros(batch, dtype=bool)
+            for group, wanted in zip(drop_groups, drop_fraction):  # each stone's own, or the whole batch
+                if wanted * margin >= 1.0:
+                    continue
+                keep = max(1, int(np.ceil(wanted * margin * len(group))))
+                threshold = np.partition(score[group], keep - 1)[keep - 1]
+                dropped[group] = score[group] > threshold
+            dropped &= active
             active[dropped] = False
             reason[dropped] = STOP_REASONS.index("dropped")
 

@@ -193,8 +193,9 @@ def candidate_conflicts(
         apart = np.any((lower_w[near[:, 0]] > upper_w[near[:, 1]]) | (lower_w[near[:, 1]] > upper_w[near[:, 0]]), axis=1)
         near = near[~apart]
     if len(near):
+        clusters = {s: _ProbeClusters.of(p) for s, p in probes.items() if len(p) >= _CLUSTERED_PROBES}
         shared = dict(stones=stones, stone_index=stone_index, T_world_stone=T_world_stone, probes=probes, boxes=boxes,
-                      config=config)
+                      clusters=clusters, config=config)
         workers = getattr(executor, "workers", 1) if executor is not None else 1
         if workers > 1 and len(near) >= _PARALLEL_PAIRS:
             parts = 2 * workers  # interleaved: crowded spots (runs of neighbouring pairs) are shared out
@@ -212,7 +213,8 @@ def candidate_conflicts(
 
 
 def _intersecting(near: np.ndarray, *, stones: Sequence[Stone], stone_index: np.ndarray, T_world_stone: np.ndarray,
-                  probes: dict[int, np.ndarray], boxes: dict[int, np.ndarray], config: SubsetConfig) -> np.ndarray:
+                  probes: dict[int, np.ndarray], boxes: dict[int, np.ndarray], clusters: dict[int, _ProbeClusters],
+                  config: SubsetConfig) -> np.ndarray:
     """(M,) bool: the pairs ``near`` (M, 2) whose candidates intersect (`candidate_conflicts`).
     Pairs are independent: any split of them gives the same answers."""
     # Test both directions: probes of a in b's field and of b in a's field. First a's centroid
@@ -231,12 +233,37 @@ def _intersecting(near: np.ndarray, *, stones: Sequence[Stone], stone_index: np.
         rest = np.flatnonzero(~hit & has_centre[near[:, first]])
         hit[rest] = _probes_inside(stones, stone_index, T_world_stone, centred, boxes, near[rest, first],
                                    near[rest, second], config)
-    for probe_set in (coarse, probes):
+    for probe_set, probe_clusters in ((coarse, {}), (probes, clusters)):
         for first, second in ((0, 1), (1, 0)):
             rest = np.flatnonzero(~hit)
             hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probe_set, boxes, near[rest, first],
-                                       near[rest, second], config)
+                                       near[rest, second], config, clusters=probe_clusters)
     return hit
+
+
+@dataclass(frozen=True)
+class _ProbeClusters:
+    """A stone's probe points grouped by a grid of `_CLUSTER_CELL_M` cells (stone frame): each
+    cluster's centre (mean) and radius (farthest member), for `_probes_inside`'s certificate."""
+
+    labels: np.ndarray
+    """(P,) cluster of each probe point."""
+    centres: np.ndarray
+    """(C, 3)."""
+    radii: np.ndarray
+    """(C,)."""
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> _ProbeClusters:
+        _, labels = np.unique(np.floor(points / _CLUSTER_CELL_M).astype(np.int64), axis=0, return_inverse=True)
+        labels = labels.reshape(-1)
+        sizes = np.bincount(labels)
+        centres = np.zeros((len(sizes), 3))
+        np.add.at(centres, labels, points)
+        centres /= sizes[:, None]
+        radii = np.zeros(len(sizes))
+        np.maximum.at(radii, labels, np.linalg.norm(points - centres[labels], axis=1))
+        return cls(labels=labels, centres=centres, radii=radii)
 
 
 _PARALLEL_PAIRS = 20_000
@@ -293,6 +320,8 @@ def _probes_inside(
     a: np.ndarray,
     b: np.ndarray,
     config: SubsetConfig,
+    *,
+    clusters: dict[int, _ProbeClusters] | None = None,
 ) -> np.ndarray:
     """(M,) bool: some probe point of candidate a[k] lies deeper than the tolerance inside b[k].
 
@@ -301,6 +330,14 @@ def _probes_inside(
     every set to the longest, as this did before, cost 2.5x on the planner benchmark's 1,924
     candidates: 33 s against 9 s, loaded). Only points inside b's bounding box (stone frame) are
     looked up: the others are outside b.
+
+    With ``clusters`` for a's stone, a cluster of its probes (centre c, radius r) is looked up
+    only where its centre's distance d(c) < sqrt(3) r - tolerance: b's field interpolates exact
+    signed distances at its nodes (each axis' difference at most the spacing), so the gradient
+    of the trilinear interpolant (and of its extension outside the grid) is at most sqrt(3) and
+    no point of the cluster lies deeper than the tolerance otherwise. The same answers; on the
+    planner benchmark's 1,924 candidates (319,345 conflicts) the passes with every probe took
+    11 s instead of 29 s (loaded), the whole test 19 s instead of 39 s.
     """
     out = np.zeros(len(a), dtype=bool)
     if len(a) == 0:
@@ -320,6 +357,11 @@ def _probes_inside(
         lower, upper = boxes[s]
         field_ = stones[s].distance_field
         points = probes[int(probe_stone[members[0]])]
+        grouped = (clusters or {}).get(int(probe_stone[members[0]]))
+        if grouped is not None:
+            out[members] = _clusters_inside(field_, lower, upper, points, grouped, R_ba[members], t_ba[members],
+                                            config.intersection_tolerance_m)
+            continue
         step = max(1, _CHUNK_POINTS // len(points))
         for first in range(0, len(members), step):
             group = members[first:first + step]
@@ -334,6 +376,42 @@ def _probes_inside(
     return out
 
 
+def _clusters_inside(field_, lower: np.ndarray, upper: np.ndarray, points: np.ndarray, clusters: _ProbeClusters,
+                     R: np.ndarray, t: np.ndarray, tolerance: float) -> np.ndarray:
+    """(G,) bool: some of ``points`` (stone frame of a), moved by each (R, t) into b's frame, lies
+    deeper than ``tolerance`` in b's field; only the clusters the certificate leaves are looked up
+    (`_probes_inside`)."""
+    out = np.zeros(len(R), dtype=bool)
+    for first in range(0, len(R), max(1, _CHUNK_POINTS // len(points))):
+        rows = np.arange(first, min(first + max(1, _CHUNK_POINTS // len(points)), len(R)))
+        centres = np.matmul(clusters.centres[None], R[rows].transpose(0, 2, 1)) + t[rows, None, :]  # (G, C, 3)
+        reach = clusters.radii[None, :, None]
+        live = np.all((centres + reach > lower) & (centres - reach < upper), axis=2)  # the cluster's ball meets b's box
+        if not live.any():
+            continue
+        distances, _ = field_.sample(centres[live])
+        live[live] = distances - _SQRT3 * clusters.radii[np.nonzero(live)[1]] < -tolerance + _CERTIFICATE_SLACK_M
+        pair, point = np.nonzero(live[:, clusters.labels])  # the probes of the clusters left
+        if len(pair) == 0:
+            continue
+        moved = np.einsum("nij,nj->ni", R[rows[pair]], points[point]) + t[rows[pair]]
+        inside = np.all((moved > lower) & (moved < upper), axis=1)
+        if not inside.any():
+            continue
+        distances, _ = field_.sample(moved[inside])
+        out[rows[np.unique(pair[inside][distances < -tolerance])]] = True
+    return out
+
+
+_SQRT3 = float(np.sqrt(3.0))
+_CERTIFICATE_SLACK_M = 1e-6
+"""Kept in `_clusters_inside`'s certificate for rounding (float32 fields)."""
+_CLUSTER_CELL_M = 0.15
+"""Probe clusters' grid cell (`_ProbeClusters`): on the planner benchmark's candidates (loaded)
+0.12 m and 0.15 m were fastest, 0.1 m and 0.2-0.3 m slower."""
+_CLUSTERED_PROBES = 200
+"""Probe sets of at least this many points are tested by clusters (the coarse pass's every 16th
+probe is faster without: 200 against 32 points, 18.7 s against 26.5 s, loaded)."""
 _COARSE_PROBE_STRIDE = 16
 """The coarse first pass of `candidate_conflicts` tests every this-many-th probe point (1,650
 crowded seeds, 228k conflicts: 52 s with all probes at once, 31 s with a stride of 4, 17 s with 16)."""
