@@ -259,3 +259,36 @@ def test_l_shape_decomposes_into_parts_covering_its_volume():
     body = RigidBody(name="L", convex_parts=parts, mass_kg=10.0, inertia_kg_m2=0.1 * np.eye(3),
                      T_world_body=make_transform(t=[0.0, 0.0, 0.5]))
     assert len(body.convex_parts) == len(parts)
+
+
+def _abort(vertices, faces, settings):
+    import os
+
+    os.abort()
+
+
+def _abort_unless_preprocessed(vertices, faces, settings):
+    from drystone.sim import convex
+
+    if settings.get("preprocess_mode") != "on":
+        _abort(vertices, faces, settings)
+    settings = {k: v for k, v in settings.items() if k != "preprocess_mode"}  # the second try, without its cost
+    return convex.__dict__["_run_coacd_unpatched"](vertices, faces, settings)
+
+
+def test_a_decomposition_that_aborts_its_process_is_retried_then_falls_back_to_the_hull(monkeypatch):
+    """coacd's C++ asserts abort the process they run in (a stone of the freestanding benchmark
+    killed the build): it runs in a child process; when that dies it is tried again with coacd's
+    preprocessing on, and when that dies too the stone gets its convex hull, with a warning."""
+    pytest.importorskip("coacd", reason="coacd is not installed: non-convex decomposition unavailable")
+    from drystone.sim import convex
+
+    vertices, faces = l_prism()
+    monkeypatch.setattr(convex, "_run_coacd_unpatched", convex._run_coacd, raising=False)
+    monkeypatch.setattr(convex, "_run_coacd", _abort_unless_preprocessed)
+    assert len(convex_parts(vertices, faces, seed=0)) >= 2  # decomposed on the second try
+
+    monkeypatch.setattr(convex, "_run_coacd", _abort)
+    with pytest.warns(RuntimeWarning, match="coacd aborted"):
+        parts = convex_parts(vertices, faces, seed=0)
+    assert len(parts) == 1 and ConvexHull(parts[0]).volume == pytest.approx(ConvexHull(vertices).volume)

@@ -382,8 +382,9 @@ def _clusters_inside(field_, lower: np.ndarray, upper: np.ndarray, points: np.nd
     deeper than ``tolerance`` in b's field; only the clusters the certificate leaves are looked up
     (`_probes_inside`)."""
     out = np.zeros(len(R), dtype=bool)
-    for first in range(0, len(R), max(1, _CHUNK_POINTS // len(points))):
-        rows = np.arange(first, min(first + max(1, _CHUNK_POINTS // len(points)), len(R)))
+    step = max(1, _CHUNK_POINTS // len(points))
+    for first in range(0, len(R), step):
+        rows = np.arange(first, min(first + step, len(R)))
         centres = np.matmul(clusters.centres[None], R[rows].transpose(0, 2, 1)) + t[rows, None, :]  # (G, C, 3)
         reach = clusters.radii[None, :, None]
         live = np.all((centres + reach > lower) & (centres - reach < upper), axis=2)  # the cluster's ball meets b's box

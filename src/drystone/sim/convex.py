@@ -16,6 +16,8 @@ L-shaped prism of the tests ~0.7 s (2 parts). On the full 8,000-face meshes coac
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
@@ -81,14 +83,18 @@ def convex_parts(
         return (hull,)
 
     try:
-        import coacd
+        import coacd  # noqa: F401  (run in a child process, _coacd_isolated)
     except ImportError:  # pragma: no cover - coacd is a core dependency
         raise ImportError("convex decomposition of non-convex meshes needs coacd: pip install coacd") from None
-    coacd.set_log_level("error")
-    pieces = coacd.run_coacd(
-        coacd.Mesh(vertices, faces), threshold=threshold, max_convex_hull=max_parts, resolution=resolution,
-        mcts_iterations=mcts_iterations, seed=seed,
-    )
+    settings = dict(threshold=threshold, max_convex_hull=max_parts, resolution=resolution, mcts_iterations=mcts_iterations,
+                    seed=seed)
+    pieces = _coacd_isolated(vertices, faces, settings)
+    if pieces is None:  # coacd aborted: again with its manifold preprocessing forced on
+        pieces = _coacd_isolated(vertices, faces, dict(settings, preprocess_mode="on"))
+    if pieces is None:
+        warnings.warn(f"coacd aborted on a mesh of {len(faces)} faces, also with its preprocessing: its convex hull is "
+                      "used (covering, but it holds other stones out of its concavities)", RuntimeWarning, stacklevel=2)
+        return (hull,)
     parts = []
     for part_vertices, _ in pieces:
         part = _hull_vertices(np.asarray(part_vertices, dtype=np.float64))
@@ -97,6 +103,30 @@ def convex_parts(
     if not parts:  # coacd found nothing usable: the hull is the safe, covering answer
         return (hull,)
     return tuple(parts)
+
+
+def _coacd_isolated(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> list | None:
+    """coacd's pieces, run in a child process (forked, so nothing is imported again), or None if
+    that process died. A failed assertion in coacd's C++ aborts the process it runs in: on one
+    stone of the freestanding benchmark (812 vertices, three faces of zero area) its
+    triangle-intersection test asserted on every seed and killed the build; with
+    ``preprocess_mode="on"`` it decomposed the same mesh into 5 parts."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    with ProcessPoolExecutor(max_workers=1) as pool:
+        try:
+            return pool.submit(_run_coacd, vertices, faces, settings).result()
+        except BrokenProcessPool:
+            return None
+
+
+def _run_coacd(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> list:
+    import coacd
+
+    coacd.set_log_level("error")
+    return [(np.asarray(v, dtype=np.float64), np.asarray(f)) for v, f in coacd.run_coacd(coacd.Mesh(vertices, faces),
+                                                                                         **settings)]
 
 
 def _hull_vertices(points: np.ndarray) -> np.ndarray | None:
