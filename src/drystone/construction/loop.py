@@ -124,8 +124,9 @@ class BuildConfig:
     correspondences) instead of the paper's n closest descriptor pairs overall. On the
     freestanding benchmark (10 m) after 37 stones, 71 % of the paper's 17,669 seeds lay on the
     last metre of the wall and none between 3 and 5 m, where the rim lay on bare ground: 8 planner
-    iterations had placed stones only near the two ends (descriptor hubness, see
-    SeedingConfig.frame_correspondences)."""
+    iterations had chosen 57 of their 64 placements within 2.5 m of the ends (descriptor hubness,
+    see SeedingConfig.frame_correspondences); the next, with the seeds spread, chose 16, 9 of them
+    in the middle 5 m. The demo wall (2 m) completes either way, but faster without (cli.DEMO)."""
     execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
     simulated_scan: bool = True
     """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""
