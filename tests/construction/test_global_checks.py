@@ -18,6 +18,7 @@ from drystone.construction.global_checks import (
     check_wall,
     coulomb_ka,
     stone_mass_points,
+    wall_mass_points,
 )
 from drystone.geometry.transforms import make_transform
 from drystone.planning.scene import Scene
@@ -278,6 +279,23 @@ def test_check_wall_reads_the_earth_side_and_path_from_the_design(free_faces):
     assert checks.min_fs_overturning == pytest.approx(expected.min_fs_overturning, rel=1e-9)
     if earth:
         assert {s.direction for s in checks.sections if s.retained_height_m > 0} == {-earth}
+
+
+def test_a_stone_sunk_into_the_ground_does_not_cut_a_section_below_the_foundation():
+    """A small stone at one face sunk 10 cm into the ground: cut below the ground, its buried part
+    alone would be the base under the whole wall (a negative overturning factor); the ground
+    carries it, so the lowest section lies at the foundation and the wall's factors stay those of
+    the blocks (the small stone adds little)."""
+    design = WallDesign(name="blocks", path_xy_m=((0.0, 0.0), (2.0, 0.0)), height_m=2.0, mean_thickness_m=1.0,
+                        rake_deg=(0.0, 0.0))
+    wall = wall_from_design(design)
+    sunk = block_scene().with_stone(box_stone("pebble", (0.2, 0.2, 0.2)), make_transform(np.eye(3), [1.0, 0.4, 0.0]))
+    checks = check_wall(sunk, wall)
+    assert min(c.z_m for c in checks.sections) == pytest.approx(wall.foundation_z_m)
+    assert checks.min_fs_overturning > 1.5
+    points, masses, _ = wall_mass_points(sunk)
+    below = check_sections(points, masses, PATH)  # cut from the pebble's bottom, as before
+    assert below.min_fs_overturning < 0
 
 
 def test_design_check_of_a_rectangular_wall_is_the_textbook_one_and_batter_helps():

@@ -359,7 +359,13 @@ def check_wall(scene: Scene, wall: WallTarget, *, config: GlobalCheckConfig = Gl
         check_transform(placed.T_world_stone, name=f"T_world_stone of {placed.stone.id!r}")
     points, masses, _ = wall_mass_points(scene, cell_m=config.cell_m)
     path = wall.bottom_border()[:, :2]
-    return check_sections(points, masses, path, earth_side=earth_side, back_batter_deg=batter, config=config)
+    # No section below the foundation: the ground carries what lies on it. A stone sunk into the
+    # ground (its refined pose a few cm low) made the lowest cut one through its buried part alone,
+    # with the whole wall's weight above a base of that stone's width: on the freestanding
+    # benchmark's 58-stone twin (49 of 80,395 mass points below the ground) an overturning factor
+    # of -4.6, and 28 for the same segment cut at the foundation.
+    base = max(float(points[:, 2].min() - 0.5 * config.cell_m), wall.foundation_z_m)
+    return check_sections(points, masses, path, earth_side=earth_side, back_batter_deg=batter, base_z_m=base, config=config)
 
 
 
