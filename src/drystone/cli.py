@@ -285,7 +285,8 @@ def cmd_perceive(args: argparse.Namespace) -> int:
         raise DrystoneError(f"--site must be pile, scatter or a folder of stone meshes; {folder} is none of these")
     config = SimulatedSiteConfig(n_stones=args.stones, layout="scatter" if args.site == "scatter" else "pile", seed=args.seed,
                                  views=args.views, meshes_folder=folder, units=args.units, scale=args.scale, oracle=args.oracle,
-                                 mapping=InstanceMapConfig(hidden_point_removal=not args.no_hpr, label_diffusion=not args.no_diffusion))
+                                 mapping=InstanceMapConfig(hidden_point_removal=not args.no_hpr, label_diffusion=not args.no_diffusion,
+                                                           **({"split": None} if args.no_split else {})))
     segmenter = None
     if args.model and not args.oracle:
         from drystone.perception.segment2d import StoneSegmenter
@@ -779,6 +780,7 @@ def build_parser() -> argparse.ArgumentParser:
     perceive_command.add_argument("--oracle", action="store_true", help="segment with the truth masks (the 3D stage's upper bound)")
     perceive_command.add_argument("--no-hpr", action="store_true", help="without hidden point removal")
     perceive_command.add_argument("--no-diffusion", action="store_true", help="without label diffusion")
+    perceive_command.add_argument("--no-split", action="store_true", help="without splitting instances that join touching stones")
     perceive_command.add_argument("--out", default="drystone-perceive", help="folder for instances.ply, metrics.json, frames.png")
     perceive_command.set_defaults(func=cmd_perceive)
     view = with_db(commands.add_parser("view", help="web viewer of the twin: wall, candidates, inventory, history, terrain"))

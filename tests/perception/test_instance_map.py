@@ -184,7 +184,7 @@ def test_a_stone_seen_from_two_poses_keeps_one_instance_id(tmp_path):
               _frame(mesh, owner, np.array([-1.0, -3.0, 2.2]), np.array([-0.3, -3.0, 3.0]), target, rng)]
     instance_map = perceive(frames, None, config=InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05)))
     instances = instance_map.instances()
-    steps = {"integrate", "project", "visibility", "associate", "vote", "reproject", "diffuse", "segment", "total"}
+    steps = {"integrate", "project", "visibility", "associate", "vote", "reproject", "diffuse", "split", "segment", "total"}
     assert [set(report.seconds) for report in instance_map.reports] == [steps, steps]
     assert len(instances) == 2  # two stones, two ids, however many views
     points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
@@ -348,5 +348,48 @@ def test_a_mask_joining_two_stones_the_map_tells_apart_does_not_merge_them():
 
     base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05))
     assert stones_found(base) == {0, 1}
-    # Without the rule the joined masks outvote the first image: one instance takes both stones.
-    assert len(stones_found(dataclasses.replace(base, merged_mask_cover=None))) < 2
+    # Without the rule (and without splitting, which the first image's parting masks would also
+    # allow) the joined masks outvote the first image: one instance takes both stones.
+    assert len(stones_found(dataclasses.replace(base, merged_mask_cover=None, split=None))) < 2
+
+
+def test_an_instance_founded_by_a_mask_joining_two_stones_is_split_when_later_views_part_them():
+    from drystone.perception.segment2d import Segmentation
+
+    rng = np.random.default_rng(5)
+    mesh, owner, _ = _scene()
+    target = np.array([0.0, 0.4, 0.3])
+    eyes = [(np.array([3.0, -1.0, 2.0]), np.array([3.0, -0.2, 2.8])), (np.array([3.2, -0.6, 2.1]), np.array([3.2, 0.2, 2.9])),
+            (np.array([2.8, -1.4, 1.9]), np.array([2.8, -0.6, 2.7]))]
+    frames = [_frame(mesh, owner, camera, lidar, target, rng) for camera, lidar in eyes]
+
+    def masks(frame, joined: bool) -> Segmentation:
+        instance = frame.image.instance
+        if joined:
+            return Segmentation(masks=(instance >= 0)[None], scores=np.ones(1))
+        return Segmentation(masks=np.stack([instance == 0, instance == 1]), scores=np.ones(2))
+
+    # The first image joins the stones and founds one instance; the next two part them.
+    segmentations = [masks(frames[0], True), masks(frames[1], False), masks(frames[2], False)]
+    points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
+    truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
+
+    def stones_found(config: InstanceMapConfig) -> set[int]:
+        given = iter(segmentations)
+        instance_map = perceive(frames, lambda _rgb: next(given), config=config)
+        voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
+        found = set()
+        for instance in instance_map.instances():
+            own = instance_map.voxel_labels == instance.id
+            for stone in (0, 1):
+                if np.sum(own & (voxel_truth == stone)) / np.sum(own | (voxel_truth == stone)) > 0.9:
+                    found.add(stone)
+        return found
+
+    base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05))
+    assert stones_found(base) == {0, 1}
+    # Without splitting the founding mask's votes keep both stones in one instance.
+    assert len(stones_found(dataclasses.replace(base, split=None))) < 2
+    # The cut alone is not enough: no image parts them, no split.
+    segmentations = [masks(frame, True) for frame in frames]
+    assert len(stones_found(base)) < 2

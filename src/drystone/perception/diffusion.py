@@ -25,7 +25,7 @@ state, keep it converging as votes arrive ("continually").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -72,6 +72,8 @@ class DiffusionResult:
     """(V,) float the probability of that label."""
     state: np.ndarray
     """(V, L) float32 the label distributions (the warm start of the next call)."""
+    edges: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """(i, j, weights) of the graph's directed edges from the updated voxels, where known."""
 
 
 def edge_weights(
@@ -148,4 +150,4 @@ def diffuse_voxel_map(voxel_map, *, active: np.ndarray | None = None, config: Di
     weights = edge_weights(voxel_map.means, normals, i, j, voxel_map.config.voxel_size_m, config)
     result = diffuse_labels(voxel_map.votes, i, j, weights, initial=voxel_map.label_state, active=active, config=config)
     voxel_map.label_state[:] = result.state
-    return result
+    return replace(result, edges=(i, j, weights))

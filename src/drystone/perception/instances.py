@@ -24,7 +24,9 @@ Paper, "Mapping and segmentation" (Fig. 6, C to F), one update per camera image:
    was given (a mask that had too few returns then is associated or starts an instance now).
    On the simulated site the camera often sees a stone from one pose and the arm LiDAR returns
    from it only at the next one, and without this those returns meet only small masks or none;
-8. graph-based label diffusion regularises the voxel labels (``perception.diffusion``).
+8. graph-based label diffusion regularises the voxel labels (``perception.diffusion``);
+9. an instance whose voxel graph has a cheap normalized cut, two touching stones that a mask
+   joined, is split in two (our extension, ``perception.splitting``); its votes move with it.
 
 The result per instance (``StoneInstance``): its points, voxels, confidence and the history of its
 observations, the input of grasp planning. Figures (AP50, recall, time per frame, with and without
@@ -42,8 +44,9 @@ import numpy as np
 from drystone.errors import InputError
 from drystone.geometry.camera import pixel_indices, project
 from drystone.geometry.transforms import check_transform
-from drystone.perception.diffusion import DiffusionConfig, diffuse_voxel_map
+from drystone.perception.diffusion import DiffusionConfig, diffuse_voxel_map, edge_weights
 from drystone.perception.mapping import MappingConfig, VoxelMap, unpack_keys
+from drystone.perception.splitting import SplitConfig, split_joined_instances
 from drystone.perception.visibility import hidden_by_boxes, hidden_point_removal, splat_depth_image
 
 
@@ -90,6 +93,19 @@ class InstanceMapConfig:
     2x faster on a frame of 55k returns for the same accuracy; None: on the raw returns."""
     label_diffusion: bool = True
     """Regularise labels by diffusion; off: each voxel takes the label with most votes."""
+    split: SplitConfig | None = field(default_factory=SplitConfig)
+    """After each update, split the instances whose voxel graph (the diffusion's edge weights)
+    has a normalized cut below ``SplitConfig.max_normalized_cut`` where a kept image shows the two
+    sides in two different masks: a learned mask that joins two touching stones in the view that
+    founds an instance leaves one instance over both, and the later views that part them cannot
+    undo it (``perception.splitting``). The moving side's votes and label state go to the
+    instance its parting mask was given, when that one is smaller than the side (it was started
+    for the mask and the older votes outweighed it), else to a new instance that inherits the
+    observations; so the next views associate with each stone. Our extension; None: no splitting
+    (the paper). Measured with the shipped segmenter on simulated tuning piles (seeds 2000-2003 /
+    2004-2007, not the benchmark's), 6 views: AP50 (> 30 % visible) 0.925 / 0.864 without, 0.949 /
+    0.888 with; recall 0.927 / 0.871 without, 0.955 / 0.897 with (a side always moving to a new
+    instance: 0.934 / 0.888; always to its mask's instance: 0.945 / 0.852)."""
     min_segment_points: int = 20
     """Segments with fewer visible returns are ignored (a sliver of a mask on a distant stone)."""
     min_segment_voxels: int = 3
@@ -240,7 +256,7 @@ class FrameReport:
     created: int
     seconds: dict[str, float]
     """Time per step: integrate, project, visibility, associate, vote, reproject (the new voxels in
-    the kept earlier images), diffuse, total."""
+    the kept earlier images), diffuse, split, total."""
 
 
 class InstanceMap:
@@ -254,6 +270,7 @@ class InstanceMap:
         self._labels = np.zeros(0, dtype=np.int64)
         self._confidence = np.zeros(0)
         self._kept: list[_View] = []
+        self._edges: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.reports: list[FrameReport] = []
 
     # ----- the update --------------------------------------------------------------------
@@ -344,6 +361,9 @@ class InstanceMap:
 
         self._labels, self._confidence = self._regularise()
         lap("diffuse")
+        if self.config.split is not None:
+            self._split_joined()
+        lap("split")
         seconds["total"] = time.perf_counter() - start
         report = FrameReport(frame_index=frame_index, points=new_points, projected=len(points), in_image=int(inside.sum()),
                              visible=int(visible.sum()), segments=n_segments, matched=matched, created=created,
@@ -525,7 +545,79 @@ class InstanceMap:
             _, j, _ = vmap.neighbour_pairs(1, slots=np.flatnonzero(active))
             active[j] = True
         result = diffuse_voxel_map(vmap, active=active, config=self.config.diffusion)
+        self._edges = result.edges
         return result.labels, result.confidence
+
+    def _split_joined(self) -> None:
+        """Split the instances that join touching stones (``InstanceMapConfig.split``), moving one
+        side's votes and label state to the instance it goes to."""
+        vmap = self.voxel_map
+        stone = np.flatnonzero(self._labels >= 1)
+        if not len(stone):
+            return
+        if self.config.label_diffusion and self._edges is not None:
+            i, j, weights = self._edges
+        else:
+            i, j, _ = vmap.neighbour_pairs(1, slots=stone)
+            involved = np.unique(np.concatenate([stone, j]))
+            normals = np.zeros((vmap.size, 3))
+            normals[involved] = vmap.normals(involved)[0]
+            weights = edge_weights(vmap.means, normals, i, j, vmap.config.voxel_size_m, self.config.diffusion)
+        seen_in_view: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+        def parting_view(parent: int, part: np.ndarray, rest: np.ndarray):
+            """The split, if a kept image shows the two sides mostly in two different masks: the
+            side whose mask went to another instance moves to it (to a new one if neither did)."""
+            for k, view in enumerate(self._kept):
+                if k not in seen_in_view:
+                    means = vmap.means
+                    uv, depth = project(view.intrinsics, view.T_world_camera, means)
+                    row, col, inside = pixel_indices(view.intrinsics, uv, depth)
+                    seen = self._visible(view, means, depth, row, col, inside, hpr=False)
+                    mask = np.full(len(means), -1, dtype=np.int64)
+                    mask[seen] = view.label_image[row[seen], col[seen]]
+                    seen_in_view[k] = seen, mask
+                seen, mask = seen_in_view[k]
+                majority = []
+                for voxels in (part, rest):
+                    shown = mask[voxels[seen[voxels]]]
+                    if len(shown) < self.config.split.min_voxels_seen:
+                        break
+                    values, counts = np.unique(shown, return_counts=True)
+                    best = int(np.argmax(counts))
+                    if values[best] < 0 or counts[best] < 0.5 * len(shown):
+                        break
+                    majority.append(int(values[best]))
+                if len(majority) == 2 and majority[0] != majority[1]:
+                    part_goes, rest_goes = (int(view.instance_of_mask[m]) for m in majority)
+                    if part_goes == parent:
+                        return False, adopter(rest_goes, parent, len(rest))
+                    return True, adopter(part_goes, parent, len(part))
+            return None
+
+        sizes = np.bincount(self._labels[stone], minlength=self._next_id)
+
+        def adopter(instance: int, parent: int, moving: int) -> int:
+            """The instance a side moves to: the one its parting mask was given when that holds
+            fewer voxels than the side (it was started for the mask and the older votes outweighed
+            it), else a new one (0)."""
+            return instance if instance >= 1 and instance != parent and sizes[instance] < moving else 0
+
+        decide = parting_view if self.config.split.parted_by_a_view else None
+        labels, made = split_joined_instances(self._labels, i, j, weights, self._next_id, self.config.split, decide=decide)
+        if not made:
+            return
+        self._next_id += sum(is_new for _, _, is_new in made)
+        vmap.ensure_labels(self._next_id)
+        for parent, child, is_new in made:
+            if is_new:
+                self._observations[child] = list(self._observations.get(parent, ()))
+        moved = np.flatnonzero(labels != self._labels)
+        source, target = self._labels[moved], labels[moved]
+        for table in (vmap.votes, vmap.label_state):
+            table[moved, target] += table[moved, source]
+            table[moved, source] = 0.0
+        self._labels = labels
 
     # ----- results -----------------------------------------------------------------------
     @property

@@ -81,7 +81,8 @@ class SimulatedSiteResult:
 
 
 ABLATIONS = {"without hidden point removal": {"hidden_point_removal": False},
-             "without label diffusion": {"label_diffusion": False}}
+             "without label diffusion": {"label_diffusion": False},
+             "without instance splitting": {"split": None}}
 """The 3D-stage steps the benchmark switches off one at a time."""
 
 
