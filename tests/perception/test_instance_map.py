@@ -311,85 +311,61 @@ def test_adding_label_columns_keeps_the_votes_and_does_not_reallocate_within_cap
     assert not voxel_map.votes[:, 3:].any()
 
 
-def test_a_mask_joining_two_stones_the_map_tells_apart_does_not_merge_them():
-    from drystone.perception.segment2d import Segmentation
-
+def _three_near_views():
+    """Three nearby poses of the two-stone scene: the later images see almost only voxels the first
+    one labelled."""
     rng = np.random.default_rng(5)
     mesh, owner, _ = _scene()
     target = np.array([0.0, 0.4, 0.3])
-    # Three nearby poses: the later images see almost only voxels the first one labelled.
     eyes = [(np.array([3.0, -1.0, 2.0]), np.array([3.0, -0.2, 2.8])), (np.array([3.2, -0.6, 2.1]), np.array([3.2, 0.2, 2.9])),
             (np.array([2.8, -1.4, 1.9]), np.array([2.8, -0.6, 2.7]))]
-    frames = [_frame(mesh, owner, camera, lidar, target, rng) for camera, lidar in eyes]
+    return [_frame(mesh, owner, camera, lidar, target, rng) for camera, lidar in eyes]
 
-    def masks(frame, joined: bool) -> Segmentation:
-        instance = frame.image.instance
-        if joined:  # a segmenter's mistake: both stones in one mask
-            return Segmentation(masks=(instance >= 0)[None], scores=np.ones(1))
-        return Segmentation(masks=np.stack([instance == 0, instance == 1]), scores=np.ones(2))
 
-    # The first image parts the stones, the next two join them.
-    segmentations = [masks(frames[0], False), masks(frames[1], True), masks(frames[2], True)]
+def _masks(frame, joined: bool):
+    """The truth masks of a frame, or, a segmenter's mistake, both stones in one mask."""
+    from drystone.perception.segment2d import Segmentation
+
+    instance = frame.image.instance
+    if joined:
+        return Segmentation(masks=(instance >= 0)[None], scores=np.ones(1))
+    return Segmentation(masks=np.stack([instance == 0, instance == 1]), scores=np.ones(2))
+
+
+def _stones_found(frames, segmentations, config: InstanceMapConfig) -> set[int]:
+    """The stones that some instance covers at voxel IoU > 0.9."""
     points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
     truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
+    given = iter(segmentations)
+    instance_map = perceive(frames, lambda _rgb: next(given), config=config)
+    voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
+    found = set()
+    for instance in instance_map.instances():
+        own = instance_map.voxel_labels == instance.id
+        for stone in (0, 1):
+            if np.sum(own & (voxel_truth == stone)) / np.sum(own | (voxel_truth == stone)) > 0.9:
+                found.add(stone)
+    return found
 
-    def stones_found(config: InstanceMapConfig) -> set[int]:
-        given = iter(segmentations)
-        instance_map = perceive(frames, lambda _rgb: next(given), config=config)
-        voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
-        found = set()
-        for instance in instance_map.instances():
-            own = instance_map.voxel_labels == instance.id
-            for stone in (0, 1):
-                iou = np.sum(own & (voxel_truth == stone)) / np.sum(own | (voxel_truth == stone))
-                if iou > 0.9:
-                    found.add(stone)
-        return found
 
+def test_a_mask_joining_two_stones_the_map_tells_apart_does_not_merge_them():
+    frames = _three_near_views()
+    # The first image parts the stones, the next two join them.
+    segmentations = [_masks(frames[0], False), _masks(frames[1], True), _masks(frames[2], True)]
     base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05))
-    assert stones_found(base) == {0, 1}
+    assert _stones_found(frames, segmentations, base) == {0, 1}
     # Without the rule (and without splitting, which the first image's parting masks would also
     # allow) the joined masks outvote the first image: one instance takes both stones.
-    assert len(stones_found(dataclasses.replace(base, merged_mask_cover=None, split=None))) < 2
+    assert len(_stones_found(frames, segmentations, dataclasses.replace(base, merged_mask_cover=None, split=None))) < 2
 
 
 def test_an_instance_founded_by_a_mask_joining_two_stones_is_split_when_later_views_part_them():
-    from drystone.perception.segment2d import Segmentation
-
-    rng = np.random.default_rng(5)
-    mesh, owner, _ = _scene()
-    target = np.array([0.0, 0.4, 0.3])
-    eyes = [(np.array([3.0, -1.0, 2.0]), np.array([3.0, -0.2, 2.8])), (np.array([3.2, -0.6, 2.1]), np.array([3.2, 0.2, 2.9])),
-            (np.array([2.8, -1.4, 1.9]), np.array([2.8, -0.6, 2.7]))]
-    frames = [_frame(mesh, owner, camera, lidar, target, rng) for camera, lidar in eyes]
-
-    def masks(frame, joined: bool) -> Segmentation:
-        instance = frame.image.instance
-        if joined:
-            return Segmentation(masks=(instance >= 0)[None], scores=np.ones(1))
-        return Segmentation(masks=np.stack([instance == 0, instance == 1]), scores=np.ones(2))
-
+    frames = _three_near_views()
     # The first image joins the stones and founds one instance; the next two part them.
-    segmentations = [masks(frames[0], True), masks(frames[1], False), masks(frames[2], False)]
-    points = np.vstack([transform_points(s.T_world_sensor, s.points_sensor) for f in frames for s in f.sweeps])
-    truth = np.concatenate([s.truth_instance for f in frames for s in f.sweeps])
-
-    def stones_found(config: InstanceMapConfig) -> set[int]:
-        given = iter(segmentations)
-        instance_map = perceive(frames, lambda _rgb: next(given), config=config)
-        voxel_truth = truth_voxel_labels(instance_map.voxel_map, points, truth)
-        found = set()
-        for instance in instance_map.instances():
-            own = instance_map.voxel_labels == instance.id
-            for stone in (0, 1):
-                if np.sum(own & (voxel_truth == stone)) / np.sum(own | (voxel_truth == stone)) > 0.9:
-                    found.add(stone)
-        return found
-
+    segmentations = [_masks(frames[0], True), _masks(frames[1], False), _masks(frames[2], False)]
     base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05))
-    assert stones_found(base) == {0, 1}
+    assert _stones_found(frames, segmentations, base) == {0, 1}
     # Without splitting the founding mask's votes keep both stones in one instance.
-    assert len(stones_found(dataclasses.replace(base, split=None))) < 2
+    assert len(_stones_found(frames, segmentations, dataclasses.replace(base, split=None))) < 2
     # The cut alone is not enough: no image parts them, no split.
-    segmentations = [masks(frame, True) for frame in frames]
-    assert len(stones_found(base)) < 2
+    assert len(_stones_found(frames, [_masks(frame, True) for frame in frames], base)) < 2
