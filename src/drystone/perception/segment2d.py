@@ -111,7 +111,12 @@ class SegmenterConfig:
     foreground_threshold: float = 0.5
     """Foreground probability at or above which a pixel belongs to a stone."""
     seed_threshold: float = 0.45
-    """Normalised boundary distance d at or above which a foreground pixel is a stone's core (seed)."""
+    """Normalised boundary distance d at or above which a foreground pixel is a stone's core (seed).
+    Measured and not kept: also seeding the maxima of d that stand 0.15 above their saddles
+    (h-maxima, for small stones whose predicted core stays below this) cut the masks joining two
+    stones on 16 simulated tuning piles from 124 to 100 and raised the 2D AP50 of 96 held-out
+    cabin views from 80.6 to 81.7 %, but the 3D AP50 (> 30 % visible) of ``benchmarks/perception.py
+    --piles 8`` fell from 0.838 to 0.817 (tuning piles: 0.906 to 0.913)."""
     min_area_px: int = 40
     """Instances smaller than this, in pixels at the working resolution, are dropped (0.05 % of
     the image: stones too small or too hidden to grasp; the shipped model's 160 at 640 x 480)."""
