@@ -66,10 +66,14 @@ def main() -> None:
     config = PlannerConfig(seeding=seeding, top=args.top, top_per_stone=args.top_per_stone)
     if args.releases is not None:
         config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, releases=args.releases))
+    children, main_cpu = _cpu_s()
     start = time.perf_counter()
     result = plan(scene, wall, inventory, config=config, parts=parts, executor=LocalExecutor(args.workers))
     total = time.perf_counter() - start
     print(f"one planner iteration on {args.workers} workers: {total:.0f} s (paper ~290 s; goal < 150 s)")
+    children_after, main_after = _cpu_s()
+    # CPU seconds compare runs on a machine whose speed changes from hour to hour better than wall-clock.
+    print(f"  CPU: workers {children_after - children:.0f} s, this process {main_after - main_cpu:.0f} s")
     for stage, seconds in result.timings_s.items():
         print(f"  {stage:26s} {seconds:7.1f} s")
     print("  candidates: " + ", ".join(f"{name} {value}" for name, value in result.counts.items()))
@@ -82,6 +86,14 @@ def main() -> None:
               f"approach ({p.n_place[0]:+.2f}, {p.n_place[1]:+.2f}, {p.n_place[2]:+.2f})")
     if not result.ok:
         print(f"  no placement: {result.reason}")
+
+
+def _cpu_s() -> tuple[float, float]:
+    """(CPU seconds of the finished worker processes, of this process) so far."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime, time.process_time()
 
 
 if __name__ == "__main__":

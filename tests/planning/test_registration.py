@@ -182,20 +182,22 @@ def test_early_drops_with_a_fraction_per_stone_rank_each_stone_among_its_own(spa
 
 
 def test_a_stone_seeded_deep_between_two_others_is_lifted_out_not_left_stuck(box):
-    """Four placed boxes around a 0.4 m x 0.4 m pit; the 0.6 m x 0.5 m box is seeded down into it,
-    sunk into all four. No sideways motion or turn gets it out of all of them: it is lifted once
-    and registered down again, onto them, without penetration (the paper's TICR stays stuck)."""
+    """Four placed boxes around a 0.24 m x 0.26 m pit; the 0.6 m x 0.5 m box is seeded down into
+    it, sunk into all four. No sideways motion or turn gets it out of all of them: it is lifted
+    once and registered down again, onto them, without penetration (the paper's TICR stays
+    stuck). Out of a 0.4 m x 0.4 m pit the soft steps (0.2 m rows) get it out without the lift."""
     import dataclasses
 
     wall = wall_from_design(WallDesign(name="box", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=2.0, mean_thickness_m=1.5,
                                        rake_deg=(0.0, 0.0)))
     scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
-    for x, y in ((1.5, 0.0), (2.5, 0.0), (2.0, 0.45), (2.0, -0.45)):
+    for x, y in ((1.58, 0.0), (2.42, 0.0), (2.0, 0.38), (2.0, -0.38)):
         scene = scene.with_stone(box, make_transform(np.eye(3), [x, y, 0.15]))
     space = search_space(wall, scene)
     T0 = make_transform(np.eye(3), [2.0, 0.0, 0.15])  # level with them, in the middle of the pit
     lifted = register(box, T0, space)
     assert lifted.penetration_m < 0.01 and lifted.stop_reason != "stuck"
+    assert transform_points(lifted.T_world_stone, box.vertices)[:, 2].min() > 0.29  # on top of them
     stuck = register(box, T0, space, config=dataclasses.replace(RegistrationConfig(), lift_when_stuck=False))
     assert stuck.penetration_m > 0.02
 
@@ -255,6 +257,21 @@ def test_no_balanced_progress_for_the_patience_stops_a_candidate_as_stalled(box,
     assert (impatient.stop_reason[stopped_earlier] == STOP_REASONS.index("stalled")).all()
     # Stopping early on a balanced pose loses no equilibrium.
     assert impatient.in_equilibrium.sum() >= patient.in_equilibrium.sum() - 1
+
+
+def test_a_candidate_never_balanced_for_the_unbalanced_patience_stops_as_stalled(box, boxes_on_boxes):
+    import dataclasses
+
+    space, poses = boxes_on_boxes
+    base = RegistrationConfig(keep_best_balanced=True, balanced_patience=0)
+    patient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                             config=dataclasses.replace(base, unbalanced_patience=0))
+    impatient = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                               config=dataclasses.replace(base, unbalanced_patience=3))
+    stopped_earlier = impatient.iterations < patient.iterations
+    assert stopped_earlier.any()
+    assert (impatient.stop_reason[stopped_earlier] == STOP_REASONS.index("stalled")).all()
+    assert (impatient.iterations[stopped_earlier] >= 3).all()
 
 
 def test_packed_stone_fields_interpolate_as_each_field_alone(box):

@@ -176,6 +176,14 @@ class RegistrationConfig:
     foot-point RMSE by ``balanced_progress_m`` for this many iterations has stalled (0: never)."""
     balanced_progress_m: float = 0.002
     """See ``balanced_patience``."""
+    unbalanced_patience: int = 20
+    """TICR: a candidate that has not been balanced (Eq. 7) and penetration-free in any of this
+    many iterations of its stage (coarse or fine) has stalled (0: never). Not in the paper. Of the
+    top quarter of 2048 seeds on the planner benchmark's wall, 181 ran to n_iter = 50 and 145 of
+    them were never balanced; their results survived physics in 7 % of cases. With 20: the same
+    survivors after pass 1 (159 of 512), 10 % fewer candidate-iterations (31,303 to 28,146); on
+    3000 other seeds 214 survivors of 750 against 200, 10 % fewer iterations. 12 cut 26 % of the
+    iterations but lost 10 survivors of 159."""
     equilibrium: EquilibriumConfig = field(default_factory=EquilibriumConfig)
 
 
@@ -631,8 +639,12 @@ def _one_per_voxel(rows: np.ndarray, b: np.ndarray, points: np.ndarray, voxel_m:
     return rows[order[first]]
 
 
-_SOFT_VOXEL_M = 0.1
-"""Voxel of the soft rows' subsample (the contact voxel of Eq. 7)."""
+_SOFT_VOXEL_M = 0.2
+"""Voxel of the soft rows' subsample. Soft solves were 71 % of DAQP's time (median 86 rows and 70
+active-set iterations, about 0.4 ms each, at 0.1 m, the contact voxel of Eq. 7). Measured on 3000
+seeds of the planner benchmark's wall (keep 1/4, top 750 dropped in physics): 0.1 m 71.5 s of CPU
+and 214 survivors, 0.15 m 67.0 s / 203, 0.2 m 57.7 s / 248, 0.25 m 60.1 s / 224, 0.3 m 61.2 s /
+229; on 2048 other seeds 0.2 m 168 survivors of 512 against 159."""
 _INITIAL_SLACK_M = 0.01
 """Rows with at most this slack at the current pose start the constraint generation."""
 _ROW_TOLERANCE_M = 1e-4
@@ -863,6 +875,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
     best_T = T.copy()
     best_rmse = np.full(batch, np.inf)
     best_iteration = np.zeros(batch, dtype=np.int64)
+    last_balanced = np.zeros(batch, dtype=np.int64)
     shared = dict(stone_index=stone_index, inventory=inventory, space=space, tree=tree, radius=radius, ticr=ticr, config=config)
     # The early drops rank the batch as a whole, or each stone's candidates among themselves when
     # the stones have their own fractions (physics_check.stone_shares).
@@ -890,6 +903,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             best_rmse[idx[good]] = rmse_now[good]
             best_T[idx[good]] = T[idx[good]]
             best_iteration[idx[progress_made]] = iteration
+            last_balanced[idx[balanced_now & ~lost & (now <= _RANK_PENETRATION_M)]] = iteration
 
         c = T[idx, :3, 3].copy()
         a, t = steps[:, :3], steps[:, 3:]
@@ -914,6 +928,8 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             # pose that the fit step keeps leaving (RegistrationConfig.balanced_patience).
             stalled |= np.isfinite(best_rmse[idx]) & (iteration - np.maximum(best_iteration[idx], since[idx])
                                                       >= config.balanced_patience)
+        if ticr and config.unbalanced_patience:
+            stalled |= iteration - np.maximum(last_balanced[idx], since[idx]) >= config.unbalanced_patience
         stalled &= ~settled & ~lost
         refine = (settled | stalled) & ~fine[idx]  # the coarse stage is over: go on with every sample point
         fine[idx[refine]] = True
