@@ -272,6 +272,11 @@ def test_a_candidate_never_balanced_for_the_unbalanced_patience_stops_as_stalled
     assert stopped_earlier.any()
     assert (impatient.stop_reason[stopped_earlier] == STOP_REASONS.index("stalled")).all()
     assert (impatient.iterations[stopped_earlier] >= 3).all()
+    # The rule does not depend on keeping the best balanced iterate (which, without
+    # balanced_patience, changes only the pose returned, not the iterations).
+    plain = register_batch([box], np.zeros(len(poses), dtype=np.int64), poses, space,
+                           config=dataclasses.replace(base, unbalanced_patience=3, keep_best_balanced=False))
+    np.testing.assert_array_equal(plain.iterations, impatient.iterations)
 
 
 def test_packed_stone_fields_interpolate_as_each_field_alone(box):

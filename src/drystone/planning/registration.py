@@ -903,6 +903,7 @@ def _register_chunk(job: tuple[np.ndarray, np.ndarray], *, inventory: _Inventory
             best_rmse[idx[good]] = rmse_now[good]
             best_T[idx[good]] = T[idx[good]]
             best_iteration[idx[progress_made]] = iteration
+        if ticr:
             last_balanced[idx[balanced_now & ~lost & (now <= _RANK_PENETRATION_M)]] = iteration
 
         c = T[idx, :3, 3].copy()
