@@ -12,7 +12,7 @@ image and the 3D pipeline builds the instance map, scored on voxels against the 
 (`drystone.perception.metrics`): precision and recall of instances at IoU 0.5 (recall also for the
 stones with more than 30 % of their surface seen), mean IoU of matched instances, AP50; per-frame
 time (2D segmentation plus the 3D stage). The 3D stage is rerun on the same masks without hidden
-point removal, without label diffusion and without instance splitting, to show what each buys. Goals (issue 9): AP50 >= 0.8 and
+point removal, without label diffusion, without instance splitting and without instance merging, to show what each buys. Goals (issue 9): AP50 >= 0.8 and
 recall >= 0.9 for stones more than 30 % visible.
 """
 

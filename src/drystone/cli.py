@@ -286,7 +286,8 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     config = SimulatedSiteConfig(n_stones=args.stones, layout="scatter" if args.site == "scatter" else "pile", seed=args.seed,
                                  views=args.views, meshes_folder=folder, units=args.units, scale=args.scale, oracle=args.oracle,
                                  mapping=InstanceMapConfig(hidden_point_removal=not args.no_hpr, label_diffusion=not args.no_diffusion,
-                                                           **({"split": None} if args.no_split else {})))
+                                                           **({"split": None} if args.no_split else {}),
+                                                           **({"merge": None} if args.no_merge else {})))
     segmenter = None
     if args.model and not args.oracle:
         from drystone.perception.segment2d import StoneSegmenter
@@ -750,6 +751,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg_train.add_argument("--working-width", type=int, default=None,
                            help="run the network at this image width (with --init: its area thresholds scale along)")
     seg_train.add_argument("--learning-rate", type=float, default=None, help="peak learning rate (default 3e-3)")
+    seg_train.add_argument("--small-stone-area", type=float, default=None, dest="small_stone_area_px",
+                           help="stones under this many pixels weigh (this / area)^0.5 in the loss, up to 4x (default 0: off)")
     seg_evaluate = segment.add_parser("evaluate", help="mask precision, recall, AP50 at IoU 0.5 on a folder of .npz")
     seg_evaluate.add_argument("dir")
     seg_evaluate.add_argument("--model", default=None, help="model file (default: the shipped one)")
@@ -781,6 +784,7 @@ def build_parser() -> argparse.ArgumentParser:
     perceive_command.add_argument("--no-hpr", action="store_true", help="without hidden point removal")
     perceive_command.add_argument("--no-diffusion", action="store_true", help="without label diffusion")
     perceive_command.add_argument("--no-split", action="store_true", help="without splitting instances that join touching stones")
+    perceive_command.add_argument("--no-merge", action="store_true", help="without merging instances that are fragments of one stone")
     perceive_command.add_argument("--out", default="drystone-perceive", help="folder for instances.ply, metrics.json, frames.png")
     perceive_command.set_defaults(func=cmd_perceive)
     view = with_db(commands.add_parser("view", help="web viewer of the twin: wall, candidates, inventory, history, terrain"))

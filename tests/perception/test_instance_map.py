@@ -15,6 +15,7 @@ from drystone.geometry.transforms import invert_transform, make_transform, rotat
 from drystone.perception.diffusion import DiffusionConfig, diffuse_voxel_map
 from drystone.perception.instances import InstanceMap, InstanceMapConfig
 from drystone.perception.mapping import MappingConfig, VoxelMap, remove_self_points
+from drystone.perception.splitting import MergeConfig
 from drystone.perception.metrics import match_voxel_instances, truth_voxel_labels, visible_surface_fraction
 from drystone.perception.pipeline import perceive
 from drystone.perception.visibility import hidden_point_removal
@@ -369,3 +370,29 @@ def test_an_instance_founded_by_a_mask_joining_two_stones_is_split_when_later_vi
     assert len(_stones_found(frames, segmentations, dataclasses.replace(base, split=None))) < 2
     # The cut alone is not enough: no image parts them, no split.
     assert len(_stones_found(frames, [_masks(frame, True) for frame in frames], base)) < 2
+
+
+def _halved(frame):
+    """The truth masks of a frame with a segmenter's other mistake: the box (stone 1) cut into its
+    left and right halves."""
+    from drystone.perception.segment2d import Segmentation
+
+    instance = frame.image.instance
+    box = instance == 1
+    middle = int(np.median(np.nonzero(box)[1]))
+    left = box & (np.arange(box.shape[1])[None, :] < middle)
+    return Segmentation(masks=np.stack([instance == 0, left, box & ~left]), scores=np.ones(3))
+
+
+def test_fragments_of_one_stone_are_merged_when_a_later_view_shows_it_whole():
+    frames = _three_near_views()
+    # The first image halves the box and founds two instances on it; the next two show it whole.
+    segmentations = [_halved(frames[0]), _masks(frames[1], False), _masks(frames[2], False)]
+    # The box's halves cut at Ncut 0.085 (two flat faces and their crease at 0.05 m voxels; the
+    # fragments of the simulated stones cut dearer, hence the default threshold of 0.1).
+    base = InstanceMapConfig(mapping=MappingConfig(voxel_size_m=0.05), merge=MergeConfig(min_normalized_cut=0.05))
+    assert _stones_found(frames, segmentations, base) == {0, 1}
+    # Without merging the halves stay apart: the whole masks vote for each half in its own voxels.
+    assert _stones_found(frames, segmentations, dataclasses.replace(base, merge=None)) == {0}
+    # The dear cut alone is not enough: with every image halving the box, no merge.
+    assert _stones_found(frames, [_halved(frame) for frame in frames], base) == {0}

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 torch = pytest.importorskip("torch")
 
@@ -332,3 +333,22 @@ def test_training_continues_a_model_at_another_working_width(tmp_path):
     assert len(loaded.metadata["trainings"]) == 1 and loaded.metadata["trainings"][0]["steps"] == 2
     with pytest.raises(InputError, match="not both"):
         st.train(folder, tmp_path / "x.pt", config=config, initial=base, segmenter_config=TINY)
+
+
+def test_small_stones_weigh_more_in_the_loss_by_the_square_root_of_their_area():
+    rng = np.random.default_rng(2)
+    # Both stones on the middle column, so that the crop's random left-right flip maps each onto itself.
+    rgb, instance = textured_image(rng, (96, 128), [((30, 64), 20), ((75, 64), 5)])
+    areas = np.bincount(instance[instance >= 0])
+    config = st.TrainingConfig(crop_px=(96, 128), scale_range=(1.0, 1.0), rotation_deg=0.0, colour_jitter=0.0,
+                               noise_std=0.0, stone_centred=0.0, small_stone_area_px=400.0)
+    image = st._prepared(st.Sample(rgb=rgb, instance=instance), 128, config.small_stone_area_px)
+    _, foreground, _, weight = st.augment_batch([image], config, torch.Generator().manual_seed(0))
+    weight = weight[0, 0].numpy()
+    # The crop is the whole image, unzoomed: each stone's core keeps its weight, the ground weighs 1.
+    for k in (0, 1):
+        core = ndimage.binary_erosion(instance == k, iterations=2)
+        expected = np.clip(np.sqrt(400.0 / areas[k]), 1.0, st.MAX_SMALL_STONE_WEIGHT)
+        assert np.median(weight[core]) == pytest.approx(expected, rel=0.02)
+    assert np.median(weight[ndimage.binary_erosion(instance < 0, iterations=2)]) == pytest.approx(1.0)
+    assert areas[1] < 400 < areas[0]  # the big stone is at weight 1, the small one above it

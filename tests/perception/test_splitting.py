@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from drystone.errors import InputError
-from drystone.perception.splitting import SplitConfig, best_normalized_cut, split_joined_instances
+from drystone.perception.splitting import (
+    MergeConfig,
+    SplitConfig,
+    adjacent_normalized_cuts,
+    best_normalized_cut,
+    split_joined_instances,
+)
 
 
 def _two_cliques(n: int, bridge: float) -> np.ndarray:
@@ -81,3 +87,23 @@ def test_bad_settings_are_refused():
         SplitConfig(min_part=0.5)
     with pytest.raises(InputError, match="square"):
         best_normalized_cut(np.ones((3, 4)))
+
+
+def test_adjacent_instances_are_ranked_by_the_normalized_cut_of_their_common_boundary():
+    # Instance 1 and 2: two halves of one clique (a dear cut); 2 and 3: two cliques under a weak bridge.
+    n = 6
+    weights = np.zeros((3 * n, 3 * n))
+    weights[: 2 * n, : 2 * n] = 1.0
+    weights[2 * n:, 2 * n:] = 1.0
+    np.fill_diagonal(weights, 0.0)
+    weights[2 * n - 1, 2 * n] = weights[2 * n, 2 * n - 1] = 0.1
+    i, j = np.nonzero(weights)
+    labels = np.repeat([1, 2, 3], n)
+    cuts = adjacent_normalized_cuts(labels, i, j, weights[i, j])
+    assert [(a, b) for a, b, _ in cuts] == [(1, 2), (2, 3)]
+    # Halves of K12: cut n^2 = 36, vol of a half within both 2 * 15 + 36 = 66; so Ncut = 2 * 36 / 66.
+    assert cuts[0][2] == pytest.approx(2 * 36 / 66)
+    # Two K6 under a bridge of 0.1: vol 2 * 15 + 0.1 each.
+    assert cuts[1][2] == pytest.approx(2 * 0.1 / 30.1)
+    with pytest.raises(InputError, match="min_normalized_cut"):
+        MergeConfig(min_normalized_cut=0.0)

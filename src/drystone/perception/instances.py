@@ -26,7 +26,9 @@ Paper, "Mapping and segmentation" (Fig. 6, C to F), one update per camera image:
    from it only at the next one, and without this those returns meet only small masks or none;
 8. graph-based label diffusion regularises the voxel labels (``perception.diffusion``);
 9. an instance whose voxel graph has a cheap normalized cut, two touching stones that a mask
-   joined, is split in two (our extension, ``perception.splitting``); its votes move with it.
+   joined, is split in two (our extension, ``perception.splitting``); its votes move with it;
+   and two touching instances whose common boundary is dear to cut, fragments of one stone that
+   a later image shows in one mask, are merged (also ours).
 
 The result per instance (``StoneInstance``): its points, voxels, confidence and the history of its
 observations, the input of grasp planning. Figures (AP50, recall, time per frame, with and without
@@ -46,7 +48,7 @@ from drystone.geometry.camera import pixel_indices, project
 from drystone.geometry.transforms import check_transform
 from drystone.perception.diffusion import DiffusionConfig, diffuse_voxel_map, edge_weights
 from drystone.perception.mapping import MappingConfig, VoxelMap, unpack_keys
-from drystone.perception.splitting import SplitConfig, split_joined_instances
+from drystone.perception.splitting import MergeConfig, SplitConfig, adjacent_normalized_cuts, split_joined_instances
 from drystone.perception.visibility import hidden_by_boxes, hidden_point_removal, splat_depth_image
 
 
@@ -106,6 +108,17 @@ class InstanceMapConfig:
     2004-2007, not the benchmark's), 6 views: AP50 (> 30 % visible) 0.925 / 0.864 without, 0.949 /
     0.888 with; recall 0.927 / 0.871 without, 0.955 / 0.897 with (a side always moving to a new
     instance: 0.934 / 0.888; always to its mask's instance: 0.945 / 0.852)."""
+    merge: MergeConfig | None = field(default_factory=MergeConfig)
+    """After splitting, merge the touching instances whose common boundary is dear to cut (the
+    surface runs on smoothly across it, Ncut above ``MergeConfig.min_normalized_cut``) where a kept
+    image shows both mostly in one mask: a mask that covered part of a stone founds an instance,
+    and the masks of later views that cover the whole stone keep the parts apart
+    (``merged_mask_cover``) (``perception.splitting``). Our extension; None: no merging (the
+    paper). Measured with the shipped segmenter, 6 views, on simulated tuning piles (seeds
+    2008-2015 / 2016-2023, not the benchmark's): AP50 (> 30 % visible) 0.853 / 0.875 without,
+    0.865 / 0.898 with; recall 0.866 / 0.896 without, 0.871 / 0.905 with; precision 0.75 / 0.72
+    without, 0.86 / 0.85 with (fragments are false instances). Threshold 0.05 and 0.15 on the
+    first set: AP50 0.857 and 0.851; without the image test: 0.846."""
     min_segment_points: int = 20
     """Segments with fewer visible returns are ignored (a sliver of a mask on a distant stone)."""
     min_segment_voxels: int = 3
@@ -256,7 +269,7 @@ class FrameReport:
     created: int
     seconds: dict[str, float]
     """Time per step: integrate, project, visibility, associate, vote, reproject (the new voxels in
-    the kept earlier images), diffuse, split, total."""
+    the kept earlier images), diffuse, split (splitting and merging instances), total."""
 
 
 class InstanceMap:
@@ -361,8 +374,11 @@ class InstanceMap:
 
         self._labels, self._confidence = self._regularise()
         lap("diffuse")
+        view_masks = self._kept_view_masks()  # shared: splitting does not move voxels
         if self.config.split is not None:
-            self._split_joined()
+            self._split_joined(view_masks)
+        if self.config.merge is not None:
+            self._merge_fragments(view_masks)
         lap("split")
         seconds["total"] = time.perf_counter() - start
         report = FrameReport(frame_index=frame_index, points=new_points, projected=len(points), in_image=int(inside.sum()),
@@ -548,47 +564,68 @@ class InstanceMap:
         self._edges = result.edges
         return result.labels, result.confidence
 
-    def _split_joined(self) -> None:
+    def _instance_graph(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The directed edges (i, j) and weights of the voxel graph around the stone voxels: the
+        diffusion's, or computed the same way without diffusion."""
+        vmap = self.voxel_map
+        if self.config.label_diffusion and self._edges is not None:
+            return self._edges
+        stone = np.flatnonzero(self._labels >= 1)
+        i, j, _ = vmap.neighbour_pairs(1, slots=stone)
+        involved = np.unique(np.concatenate([stone, j]))
+        normals = np.zeros((vmap.size, 3))
+        normals[involved] = vmap.normals(involved)[0]
+        return i, j, edge_weights(vmap.means, normals, i, j, vmap.config.voxel_size_m, self.config.diffusion)
+
+    def _kept_view_masks(self):
+        """For each kept image, lazily: (V,) bool the voxels its camera sees (body and frame,
+        no HPR) and (V,) the mask index each of them falls in (-1 none)."""
+        vmap = self.voxel_map
+        cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+        def masks_of(k: int) -> tuple[np.ndarray, np.ndarray]:
+            if k not in cache:
+                view, means = self._kept[k], vmap.means
+                uv, depth = project(view.intrinsics, view.T_world_camera, means)
+                row, col, inside = pixel_indices(view.intrinsics, uv, depth)
+                seen = self._visible(view, means, depth, row, col, inside, hpr=False)
+                mask = np.full(len(means), -1, dtype=np.int64)
+                mask[seen] = view.label_image[row[seen], col[seen]]
+                cache[k] = seen, mask
+            return cache[k]
+
+        return masks_of
+
+    @staticmethod
+    def _majority_mask(voxels: np.ndarray, seen: np.ndarray, mask: np.ndarray, min_seen: int) -> int | None:
+        """The mask holding most (at least half) of the seen ``voxels``, None when fewer than
+        ``min_seen`` are seen or most are in no mask."""
+        shown = mask[voxels[seen[voxels]]]
+        if len(shown) < min_seen:
+            return None
+        values, counts = np.unique(shown, return_counts=True)
+        best = int(np.argmax(counts))
+        if values[best] < 0 or counts[best] < 0.5 * len(shown):
+            return None
+        return int(values[best])
+
+    def _split_joined(self, view_masks) -> None:
         """Split the instances that join touching stones (``InstanceMapConfig.split``), moving one
         side's votes and label state to the instance it goes to."""
         vmap = self.voxel_map
         stone = np.flatnonzero(self._labels >= 1)
         if not len(stone):
             return
-        if self.config.label_diffusion and self._edges is not None:
-            i, j, weights = self._edges
-        else:
-            i, j, _ = vmap.neighbour_pairs(1, slots=stone)
-            involved = np.unique(np.concatenate([stone, j]))
-            normals = np.zeros((vmap.size, 3))
-            normals[involved] = vmap.normals(involved)[0]
-            weights = edge_weights(vmap.means, normals, i, j, vmap.config.voxel_size_m, self.config.diffusion)
-        seen_in_view: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        i, j, weights = self._instance_graph()
+        min_seen = self.config.split.min_voxels_seen
 
         def parting_view(parent: int, part: np.ndarray, rest: np.ndarray):
             """The split, if a kept image shows the two sides mostly in two different masks: the
             side whose mask went to another instance moves to it (to a new one if neither did)."""
             for k, view in enumerate(self._kept):
-                if k not in seen_in_view:
-                    means = vmap.means
-                    uv, depth = project(view.intrinsics, view.T_world_camera, means)
-                    row, col, inside = pixel_indices(view.intrinsics, uv, depth)
-                    seen = self._visible(view, means, depth, row, col, inside, hpr=False)
-                    mask = np.full(len(means), -1, dtype=np.int64)
-                    mask[seen] = view.label_image[row[seen], col[seen]]
-                    seen_in_view[k] = seen, mask
-                seen, mask = seen_in_view[k]
-                majority = []
-                for voxels in (part, rest):
-                    shown = mask[voxels[seen[voxels]]]
-                    if len(shown) < self.config.split.min_voxels_seen:
-                        break
-                    values, counts = np.unique(shown, return_counts=True)
-                    best = int(np.argmax(counts))
-                    if values[best] < 0 or counts[best] < 0.5 * len(shown):
-                        break
-                    majority.append(int(values[best]))
-                if len(majority) == 2 and majority[0] != majority[1]:
+                seen, mask = view_masks(k)
+                majority = [self._majority_mask(voxels, seen, mask, min_seen) for voxels in (part, rest)]
+                if None not in majority and majority[0] != majority[1]:
                     part_goes, rest_goes = (int(view.instance_of_mask[m]) for m in majority)
                     if part_goes == parent:
                         return False, adopter(rest_goes, parent, len(rest))
@@ -618,6 +655,44 @@ class InstanceMap:
             table[moved, target] += table[moved, source]
             table[moved, source] = 0.0
         self._labels = labels
+
+    def _merge_fragments(self, view_masks) -> None:
+        """Merge the touching instances that are fragments of one stone (``InstanceMapConfig.merge``):
+        the smaller takes the larger's id, with its votes, label state and observations. An
+        instance merges at most once per update."""
+        config = self.config.merge
+        labels = self._labels
+        if not (labels >= 1).any():
+            return
+        i, j, weights = self._instance_graph()
+        sizes = np.bincount(labels[labels >= 1], minlength=self._next_id)
+
+        def joined_by_a_view(a: np.ndarray, b: np.ndarray) -> bool:
+            for k in range(len(self._kept)):
+                seen, mask = view_masks(k)
+                first = self._majority_mask(a, seen, mask, config.min_voxels_seen)
+                if first is not None and first == self._majority_mask(b, seen, mask, config.min_voxels_seen):
+                    return True
+            return False
+
+        vmap, touched = self.voxel_map, set()
+        for a, b, ncut in adjacent_normalized_cuts(labels, i, j, weights):
+            if ncut <= config.min_normalized_cut:
+                break
+            if a in touched or b in touched:
+                continue
+            if config.joined_by_a_view and not joined_by_a_view(np.flatnonzero(labels == a), np.flatnonzero(labels == b)):
+                continue
+            keep, gone = (a, b) if sizes[a] >= sizes[b] else (b, a)
+            labels[labels == gone] = keep
+            for view in self._kept:  # their masks vote for the merged instance from now on
+                view.instance_of_mask[view.instance_of_mask == gone] = keep
+            for table in (vmap.votes, vmap.label_state):
+                table[:, keep] += table[:, gone]
+                table[:, gone] = 0.0
+            self._observations[keep] = sorted([*self._observations.get(keep, ()), *self._observations.pop(gone, ())],
+                                              key=lambda o: o.frame_index)
+            touched |= {a, b}
 
     # ----- results -----------------------------------------------------------------------
     @property

@@ -17,7 +17,9 @@ left-right flip in one affine resampling of image and targets; then per-image co
 
 Loss. Foreground: binary cross-entropy plus soft Dice. Boundary distance: binary cross-entropy
 against the normalised distance target, weighted to the stones (on the background it is not used
-by the grouping).
+by the grouping). Optionally (``small_stone_area_px``) the pixels of a small stone weigh more in
+both cross-entropies, (area_ref / area)^0.5 up to 4x, so that a stone of a hundred pixels counts
+nearer to a boulder of thousands (class balancing per instance; the grouping needs a core in each).
 
 Continuing. :func:`train` with ``initial`` starts from a trained model instead of new weights,
 optionally at another working width (``drystone segment train DIR --init MODEL --working-width
@@ -96,6 +98,15 @@ class TrainingConfig:
     """Fraction of the run with a linear learning-rate warm-up."""
     distance_weight: float = 1.0
     """Weight of the boundary-distance loss relative to the foreground loss."""
+    small_stone_area_px: float = 0.0
+    """Stones smaller than this (pixels at the working resolution, before the crop's zoom) weigh
+    (this / area)^0.5 in the loss, at most ``MAX_SMALL_STONE_WEIGHT`` (module docstring); 0: every
+    pixel weighs the same. Measured: continuing the shipped model for 40 minutes (one thread, 946
+    steps, learning rate 1e-3) on its 640 x 480 cabin views with 1600 raised the 2D AP50 of 96
+    held-out cabin views (render seed 7) from 80.8 to 83.8 % and the recall from 83.3 to 86.2 %
+    (no run without it for the same time, so the share of the longer training is unknown), but
+    the 3D AP50 and recall of 24 simulated piles did not move (0.868 / 0.877 against 0.870 /
+    0.877), so that model is not shipped."""
     checkpoint_seconds: float = 120.0
     """A checkpoint of the model is written this often (seconds) to the output path."""
     threads: int = 2
@@ -120,7 +131,7 @@ class TrainingConfig:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.stone_centred <= 1:
             raise InputError(f"stone_centred must lie in [0, 1], got {self.stone_centred}")
-        for name in ("rotation_deg", "colour_jitter", "noise_std", "weight_decay", "distance_weight"):
+        for name in ("rotation_deg", "colour_jitter", "noise_std", "weight_decay", "distance_weight", "small_stone_area_px"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not 0 <= self.warmup_fraction < 1:
@@ -367,9 +378,14 @@ def read_coco(coco_json: str | os.PathLike, image_dir: str | os.PathLike, *,
 # --- training ----------------------------------------------------------------------------------------
 
 
-def _prepared(sample: Sample, working_width_px: int):
-    """(6, h, w) uint8 tensor at the working resolution: RGB, foreground (255 stone),
-    boundary distance (0-255), loss weight (255 counted, 0 ignored)."""
+MAX_SMALL_STONE_WEIGHT = 4.0
+"""The most a small stone's pixel weighs in the loss (``TrainingConfig.small_stone_area_px``)."""
+
+
+def _prepared(sample: Sample, working_width_px: int, small_stone_area_px: float = 0.0):
+    """(7, h, w) uint8 tensor at the working resolution: RGB, foreground (255 stone),
+    boundary distance (0-255), loss weight (255 counted, 0 ignored), and the pixel's stone's
+    weight (``TrainingConfig.small_stone_area_px``, 1 to MAX_SMALL_STONE_WEIGHT) mapped onto 0-255."""
     torch = _torch()
     from PIL import Image
 
@@ -382,11 +398,17 @@ def _prepared(sample: Sample, working_width_px: int):
         c = np.minimum(((np.arange(working_width_px) + 0.5) * width / working_width_px).astype(int), width - 1)
         instance = instance[r][:, c]
     stones = instance >= 0
+    size_weight = np.ones(instance.shape)
+    if small_stone_area_px > 0 and stones.any():
+        area = np.bincount(instance[stones])
+        per_stone = np.clip(np.sqrt(small_stone_area_px / np.maximum(area, 1)), 1.0, MAX_SMALL_STONE_WEIGHT)
+        size_weight[stones] = per_stone[instance[stones]]
     channels = np.concatenate([
         rgb.transpose(2, 0, 1),
         (stones * 255).astype(np.uint8)[None],
         np.round(distance_target(np.where(stones, instance, -1)) * 255).astype(np.uint8)[None],
         ((instance != IGNORE) * 255).astype(np.uint8)[None],
+        np.round((size_weight - 1) * 255 / (MAX_SMALL_STONE_WEIGHT - 1)).astype(np.uint8)[None],
     ])
     return torch.from_numpy(np.ascontiguousarray(channels))
 
@@ -407,8 +429,9 @@ def _jitter(rgb, strength: float, generator):
 def augment_batch(images: Sequence, config: TrainingConfig, generator):
     """A training batch from prepared samples (module docstring, "Augmentation").
 
-    images: (6, h, w) uint8 tensors (`_prepared`); returns (B, 3, rows, cols) standardised input,
-    (B, 1, rows, cols) foreground target, distance target and loss weight, floats in [0, 1].
+    images: (7, h, w) uint8 tensors (`_prepared`); returns (B, 3, rows, cols) standardised input,
+    (B, 1, rows, cols) foreground target and distance target, floats in [0, 1], and the loss
+    weight (0 ignored, 1 counted, up to MAX_SMALL_STONE_WEIGHT on small stones).
     The colours are changed and standardised over the whole image before cropping, as
     `StoneSegmenter.predict` standardises whole images (a crop centred on a stone has other
     statistics); the area a crop takes from outside the image is the image's mean colour."""
@@ -444,10 +467,11 @@ def augment_batch(images: Sequence, config: TrainingConfig, generator):
             [2 / w * cos * flip * cols / 2 / scale, -2 / w * sin * rows / 2 / scale, 2 * cx / w - 1],
             [2 / h * sin * flip * cols / 2 / scale, 2 / h * cos * rows / 2 / scale, 2 * cy / h - 1],
         ], dtype=torch.float32)
-        grid = F.affine_grid(theta[None], [1, 6, rows, cols], align_corners=False)
+        grid = F.affine_grid(theta[None], [1, len(full), rows, cols], align_corners=False)
         out.append(F.grid_sample(full[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0])
     batch = torch.stack(out)
-    x, foreground, distance, weight = batch[:, :3], batch[:, 3:4], batch[:, 4:5], batch[:, 5:6]
+    x, foreground, distance = batch[:, :3], batch[:, 3:4], batch[:, 4:5]
+    weight = batch[:, 5:6] * (1 + batch[:, 6:7] * (MAX_SMALL_STONE_WEIGHT - 1))
     b = len(batch)
     if config.colour_jitter > 0:
         blur = torch.rand(b, generator=generator) < 0.2  # defocus and motion
@@ -464,8 +488,8 @@ def _loss(torch, logits, foreground, distance, weight, distance_weight: float):
     fg_logit, d_logit = logits[:, 0:1], logits[:, 1:2]
     bce = (F.binary_cross_entropy_with_logits(fg_logit, foreground, reduction="none") * weight).sum() \
         / weight.sum().clamp_min(1.0)
-    p = torch.sigmoid(fg_logit) * weight
-    dice = 1 - (2 * (p * foreground).sum() + 1) / (p.sum() + (foreground * weight).sum() + 1)
+    p = torch.sigmoid(fg_logit) * weight.clamp(max=1.0)  # Dice counts each pixel once
+    dice = 1 - (2 * (p * foreground).sum() + 1) / (p.sum() + (foreground * weight.clamp(max=1.0)).sum() + 1)
     d_weight = weight * (foreground + 0.05)  # the grouping reads d on the stones only
     d_loss = (F.binary_cross_entropy_with_logits(d_logit, distance, reduction="none") * d_weight).sum() \
         / d_weight.sum().clamp_min(1.0)
@@ -492,7 +516,7 @@ def fit(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
-    images = [_prepared(s, segmenter.config.working_width_px) for s in samples]
+    images = [_prepared(s, segmenter.config.working_width_px, config.small_stone_area_px) for s in samples]
     network = segmenter.network.to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     history: list[dict] = []
@@ -762,7 +786,7 @@ def _config_from_args(args, base: TrainingConfig) -> TrainingConfig:
     changes = {}
     if getattr(args, "minutes", None) is not None:
         changes["max_seconds"] = 60.0 * args.minutes
-    for name in ("steps", "threads", "seed", "learning_rate"):
+    for name in ("steps", "threads", "seed", "learning_rate", "small_stone_area_px"):
         if getattr(args, name, None) is not None:
             changes[name] = getattr(args, name)
     return replace(base, **changes)
@@ -770,7 +794,7 @@ def _config_from_args(args, base: TrainingConfig) -> TrainingConfig:
 
 def segment_train_command(args) -> int:
     """``drystone segment train DIR --out FILE [--init MODEL] [--working-width PX] [--learning-rate LR]
-    [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
+    [--small-stone-area PX] [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
     config = _config_from_args(args, TrainingConfig())
     segmenter, _ = train(args.dir, args.out, config=config, initial=getattr(args, "init", None),
                          working_width_px=getattr(args, "working_width", None),

@@ -82,7 +82,8 @@ class SimulatedSiteResult:
 
 ABLATIONS = {"without hidden point removal": {"hidden_point_removal": False},
              "without label diffusion": {"label_diffusion": False},
-             "without instance splitting": {"split": None}}
+             "without instance splitting": {"split": None},
+             "without instance merging": {"merge": None}}
 """The 3D-stage steps the benchmark switches off one at a time."""
 
 

@@ -1,4 +1,5 @@
-"""Splitting instances that join touching stones, by a normalized cut of their voxel graph.
+"""Splitting instances that join touching stones, and merging instances that are fragments of one
+stone, by normalized cuts of their voxel graph.
 
 The learned masks often join two touching stones in one view. The first such view founds one
 instance covering both, and a later view that parts them cannot undo it: each part's segment
@@ -21,6 +22,16 @@ Measured on the voxel sets of the true stones in the final maps of two simulated
 (seeds 2000-2001, truth masks; 50 stones and 51 touching pairs): the median Ncut of one stone is
 0.105 (none below 0.02, 2 below 0.05), of a touching pair 0.009; half of the pairs cut below
 0.02 with at least 85 % of voxels on the right side (the median pair: 98 %).
+
+The reverse error, one stone held by two instances (fragments: a mask that covered only part of
+the stone founded an instance, and the masks of later views that cover the whole stone keep the
+parts apart, see ``InstanceMapConfig.merged_mask_cover``), shows in the same graph: the boundary
+between two fragments runs over the stone's smooth surface, so the cut between them is dear.
+``adjacent_normalized_cuts`` gives Ncut(A, B) of every pair of touching instances, in the graph
+of A and B together. Measured on the final maps of four simulated tuning piles (seeds 2008, 2010,
+2012, 2015, shipped segmenter): of 211 touching pairs, 22 were fragments of one stone; above
+Ncut 0.1 lay 15 of these and 7 pairs of two stones (each with a part of fewer than 40 voxels), and
+with one kept image also showing both in one mask, 10 fragment pairs and no pair of two stones.
 """
 
 from __future__ import annotations
@@ -63,6 +74,49 @@ class SplitConfig:
             raise InputError(f"min_part must be in (0, 0.5), got {self.min_part}")
         if self.min_voxels < 4 or self.dense_below < 4:
             raise InputError("min_voxels and dense_below must be >= 4")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MergeConfig:
+    """When two touching instances are merged into one (``InstanceMapConfig.merge``)."""
+
+    min_normalized_cut: float = 0.1
+    """Two touching instances whose boundary costs more than this (Ncut of the pair in their joint
+    graph, `adjacent_normalized_cuts`) may be fragments of one stone (module docstring)."""
+    joined_by_a_view: bool = True
+    """Merge only where one of the images the map keeps shows both mostly in one mask, each with
+    at least ``min_voxels_seen`` visible voxels: the cut says the surface runs on smoothly, a mask
+    over both says that the camera sees one stone."""
+    min_voxels_seen: int = 3
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.min_normalized_cut < 2.0:
+            raise InputError(f"min_normalized_cut must be in (0, 2), got {self.min_normalized_cut}")
+        if self.min_voxels_seen < 1:
+            raise InputError(f"min_voxels_seen must be >= 1, got {self.min_voxels_seen}")
+
+
+def adjacent_normalized_cuts(labels: np.ndarray, i: np.ndarray, j: np.ndarray,
+                             weights: np.ndarray) -> list[tuple[int, int, float]]:
+    """[(a, b, Ncut(A, B))] for every pair a < b of instances (labels >= 1 of ``labels`` (V,))
+    joined by at least one of the directed edges (``i``, ``j``) with ``weights`` (each edge given
+    in both directions, as ``diffusion.edge_weights`` are): the normalized cut between A and B in
+    the graph of A and B together, cut / vol_A + cut / vol_B with vol_A the summed degree of A's
+    voxels within A and B. Dearest first."""
+    labels = np.asarray(labels, dtype=np.int64)
+    a, b = labels[i], labels[j]
+    n = int(labels.max(initial=0)) + 1
+    inside = (a == b) & (a >= 1)
+    internal = np.bincount(a[inside], weights=weights[inside], minlength=n)  # 2 x the inner weight
+    across = (a >= 1) & (b >= 1) & (a != b)
+    low, high = np.minimum(a[across], b[across]), np.maximum(a[across], b[across])
+    pairs, index = np.unique(low * n + high, return_inverse=True)
+    cut = np.bincount(index.ravel(), weights=weights[across], minlength=len(pairs)) / 2.0  # each edge twice
+    first, second = pairs // n, pairs % n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncut = np.nan_to_num(cut / (internal[first] + cut) + cut / (internal[second] + cut))
+    order = np.argsort(-ncut, kind="stable")
+    return [(int(first[k]), int(second[k]), float(ncut[k])) for k in order]
 
 
 def best_normalized_cut(weights, *, min_part: float = 0.2, dense_below: int = 800) -> tuple[float, np.ndarray]:
