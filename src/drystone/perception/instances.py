@@ -118,7 +118,9 @@ class InstanceMapConfig:
     2008-2015 / 2016-2023, not the benchmark's): AP50 (> 30 % visible) 0.853 / 0.875 without,
     0.865 / 0.898 with; recall 0.866 / 0.896 without, 0.871 / 0.905 with; precision 0.75 / 0.72
     without, 0.86 / 0.85 with (fragments are false instances). Threshold 0.05 and 0.15 on the
-    first set: AP50 0.857 and 0.851; without the image test: 0.846."""
+    first set: AP50 0.857 and 0.851; without the image test: 0.846. On the benchmark's 8 held-out
+    piles (``benchmarks/perception.py --piles 8``) AP50 0.849 without, 0.841 with; recall 0.870
+    and 0.856; precision 0.70 and 0.83."""
     min_segment_points: int = 20
     """Segments with fewer visible returns are ignored (a sliver of a mask on a distant stone)."""
     min_segment_voxels: int = 3
