@@ -37,6 +37,14 @@ def test_search_space_signs(space):
     np.testing.assert_allclose(normals[2], [0.0, 1.0, 0.0], atol=0.05)
 
 
+def test_the_compiled_query_gives_the_vectorised_one(space):
+    rng = np.random.default_rng(5)
+    lower, upper = space.wall.origin, space.wall.upper
+    points = rng.uniform(lower - 0.3, upper + 0.3, size=(5000, 3))  # inside the grid and beyond it
+    for got, want in zip(space.query(points), space.query_reference(points)):
+        np.testing.assert_allclose(got, want, atol=1e-12)
+
+
 def test_the_rigid_field_is_the_ground_or_the_nearest_placed_stone_at_every_node(box):
     # Each placed stone's field is sampled only on the grid block its box covers: the same field
     # as sampling it at every node of the grid.
@@ -335,9 +343,12 @@ def test_reverse_rows_are_each_candidates_nearby_rigid_points_against_its_own_fi
         np.testing.assert_allclose(rows[got][order], expected_rows[want], atol=1e-12)
 
 
-def test_one_row_per_voxel_is_the_most_demanding_row_of_each_voxel():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_one_row_per_voxel_is_the_most_demanding_row_of_each_voxel(compiled):
+    from drystone.planning.least_squares import _one_row_per_voxel
     from drystone.planning.registration import _one_per_voxel
 
+    _one_per_voxel = _one_row_per_voxel if compiled else _one_per_voxel
     rng = np.random.default_rng(4)
     points = rng.uniform(-0.5, 0.5, size=(400, 3))
     b = rng.integers(0, 20, 400) * 0.01  # with ties: the first of them in rows is kept

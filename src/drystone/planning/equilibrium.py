@@ -13,9 +13,10 @@ Method. The friction cone of contact i is replaced by a pyramid inscribed in it,
 so every admissible contact force is f_i = sum_j lambda_ij e_ij with lambda_ij >= 0 (lambda_ij is
 then the normal force carried by edge j). The wrench balance A lambda = b, with b the wrench that
 cancels gravity, is solved in the least-squares sense with lambda >= 0: a non-negative
-least-squares problem (scipy ``nnls``, Lawson-Hanson; 6 rows, H K columns). Forces are in units
-of the stone's weight m g, torques of m g L with L a length scale of the stone, so that the
-force and the torque rows weigh alike and the tolerances are fractions of m g and m g L.
+least-squares problem (Lawson-Hanson, compiled: :func:`drystone.planning.least_squares.nnls`;
+6 rows, H K columns). Forces are in units of the stone's weight m g, torques of m g L with L a
+length scale of the stone, so that the force and the torque rows weigh alike and the tolerances
+are fractions of m g and m g L.
 
 The inscribed pyramid is conservative: it admits a friction force up to mu in the edge
 directions and down to mu cos(pi / K) between them (0.92 mu for K = 8, 0.71 mu for K = 4). Its
@@ -59,9 +60,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import lsq_linear, nnls
 
 from drystone.errors import InputError
+from drystone.planning.least_squares import NNLS_ITERATIONS_PER_COLUMN, nnls, nnls_residuals_of_groups
 
 UP = np.array([0.0, 0.0, 1.0])
 """World up; gravity acts along -UP."""
@@ -366,52 +367,52 @@ def equilibria_of_groups(points: np.ndarray, normals: np.ndarray, groups: np.nda
         return ok, axes
     lever = (points - centroids[groups]) / length_scale_m[groups, None]
     wrench = _pyramid_wrenches(normals, lever, config.friction_coefficient, config.cone_edges)
-    bounds = np.searchsorted(groups, np.arange(batch + 1))
-    for b in np.flatnonzero(np.diff(bounds)):
-        _, _, ok[b], _, axes[b] = _balance(wrench[bounds[b]:bounds[b + 1]], config)
+    edges = wrench.shape[1]
+    bounds = np.searchsorted(groups, np.arange(batch + 1)) * edges
+    residual = nnls_residuals_of_groups(np.ascontiguousarray(wrench.reshape(-1, 6)), bounds, _WEIGHT)
+    has = np.flatnonzero(np.diff(bounds))
+    ok[has], axes[has] = _verdicts(residual[has], config)
     return ok, axes
 
 
 def _balance(wrench: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray, np.ndarray, bool, str, np.ndarray]:
     """NNLS of Eq. 7 on (H, K, 6) pyramid-edge wrenches (units m g, m g L): edge loads lambda,
     the residual wrench, ok, reason and omega (module docstring)."""
-    A = np.ascontiguousarray(wrench.reshape(-1, 6).T)
-    lam = _nonnegative_least_squares(A, _WEIGHT)
-
-    residual = A @ lam - _WEIGHT  # net wrench on the stone, units m g and m g L
-    # |.| as np.linalg.norm computes it (sqrt of the dot product: the same digits), without its
-    # overhead: this runs once per candidate and TICR iteration.
-    force, torque = residual[:3], residual[3:]
-    force_fraction = math.sqrt(force.dot(force))
-    torque_fraction = math.sqrt(torque.dot(torque))
-    force_ok = force_fraction <= config.force_tolerance
-    torque_ok = torque_fraction <= config.torque_tolerance
-    ok = force_ok and torque_ok
-
+    columns = np.ascontiguousarray(wrench.reshape(-1, 6))
+    lam = nnls(columns, _WEIGHT, NNLS_ITERATIONS_PER_COLUMN * len(columns))
+    residual = columns.T @ lam - _WEIGHT  # net wrench on the stone, units m g and m g L
+    ok, axis = (v[0] for v in _verdicts(residual[None], config))
     if ok:
-        reason, axis = "balanced", np.zeros(3)
-    elif not torque_ok:
-        reason, axis = "tipping", residual[3:] / torque_fraction
+        reason = "balanced"
+    elif math.sqrt(residual[3:].dot(residual[3:])) > config.torque_tolerance:
+        reason = "tipping"
     else:
         reason = "sliding"
-        axis = np.array([-residual[1], residual[0], 0.0])  # UP x residual force
-        axis_length = float(np.hypot(axis[0], axis[1]))
-        axis = axis / axis_length if axis_length > 1e-6 * force_fraction else np.zeros(3)  # vertical: no axis
-    return lam, residual, ok, reason, axis
+    return lam, residual, bool(ok), reason, axis
+
+
+def _verdicts(residual: np.ndarray, config: EquilibriumConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) balanced and (B, 3) omega of (B, 6) residual wrenches (module docstring): the
+    residual torque's direction when it tips, up x the residual force when it only slides."""
+    force, torque = residual[:, :3], residual[:, 3:]
+    force_fraction = np.sqrt(np.einsum("bi,bi->b", force, force))
+    torque_fraction = np.sqrt(np.einsum("bi,bi->b", torque, torque))
+    force_ok = force_fraction <= config.force_tolerance
+    torque_ok = torque_fraction <= config.torque_tolerance
+    ok = force_ok & torque_ok
+    axis = np.zeros((len(residual), 3))
+    tipping = ~torque_ok
+    axis[tipping] = torque[tipping] / torque_fraction[tipping, None]
+    sliding = torque_ok & ~force_ok
+    slide_axis = np.stack([-force[sliding, 1], force[sliding, 0], np.zeros(int(sliding.sum()))], axis=1)  # UP x residual force
+    axis_length = np.hypot(slide_axis[:, 0], slide_axis[:, 1])
+    horizontal = axis_length > 1e-6 * force_fraction[sliding]  # vertical: no axis
+    slide_axis[horizontal] /= axis_length[horizontal, None]
+    slide_axis[~horizontal] = 0.0
+    axis[sliding] = slide_axis
+    return ok, axis
 
 
 _WEIGHT = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
 _WEIGHT.setflags(write=False)
 """The wrench the contacts must balance: the weight, in units of m g (a read-only constant)."""
-
-
-def _nonnegative_least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """argmin |A x - b| with x >= 0: scipy's Lawson-Hanson ``nnls``; bounded least squares if it stalls."""
-    try:
-        return nnls(A, b)[0]
-    except RuntimeError:  # iteration limit (3 n) reached: degenerate, nearly parallel columns
-        pass
-    try:
-        return nnls(A, b, maxiter=30 * A.shape[1])[0]
-    except RuntimeError:
-        return lsq_linear(A, b, bounds=(0.0, np.inf), method="bvls").x

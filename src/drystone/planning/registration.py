@@ -33,13 +33,17 @@ the paper compares against), psi = 1 on every matched point and the same trust r
 
 Performance (ARCHITECTURE.md): distances and normals come from grid distance fields built once
 per planning iteration (`SearchSpace`), never from mesh queries; candidates are registered in
-batches, every array operation vectorised across the batch, so that only the two small
-per-candidate solves (the 6-row NNLS of Eq. 7 and the 6-variable QP of Eq. 8, both tens of
-microseconds in C) run in a Python loop, with the rotation of each candidate's nearby rigid
-points into its frame (`_reverse_rows`); the constraint rows of a whole batch are
-built at once, and the placed stones' fields are interpolated together (`_PackedFields`, one pass
-for every stone); batches can be spread over processes, which keep the memory they free
-(`_retain_freed_memory`: page faults on fresh temporaries took about 5 % of the CPU time).
+batches, every array operation vectorised across the batch; what runs per candidate or per point
+is compiled with numba: the two small solves of each iteration (the NNLS of Eq. 7,
+`least_squares.nnls_residuals_of_groups`, and the step's QP with its constraint generation,
+`least_squares.constrained_steps`), the free space's field lookups (`_free_space_kernel`) and
+the reverse rows (`_reverse_rows_kernel`). On 2048 seeds of the planner benchmark (keep 1/4, one
+process) that took registration from 23.2 s to 12.0 s of CPU (scipy's ``nnls`` and DAQP had
+cost 130 us and 55 us a call, mostly in the Python around them). The vectorised versions stay as
+the tests' oracles (`SearchSpace.query_reference`, `_step` with DAQP, which also solves any QP the
+compiled solver leaves unsolved). Batches can be spread over processes, which keep the memory
+they free (`_retain_freed_memory`: page faults on fresh temporaries took about 5 % of the CPU
+time).
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from drystone.errors import InputError
@@ -60,6 +65,7 @@ from drystone.planning.equilibrium import (
     voxel_subsample_groups,
 )
 from drystone.planning.executor import Executor, LocalExecutor
+from drystone.planning.least_squares import constrained_steps
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallTarget
 from drystone.stones.record import Stone
@@ -203,6 +209,15 @@ class SearchSpace:
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For (N, 3) points: signed distance to the free space's boundary (positive outside it),
         its outward unit normal n_q, and whether the nearest boundary is a rigid object."""
+        if self.wall.shape != self.rigid.shape or self.wall.spacing_m != self.rigid.spacing_m or not np.array_equal(
+                self.wall.origin, self.rigid.origin):
+            return self.query_reference(points)
+        return _free_space_kernel(self.wall.values.reshape(-1), self.rigid.values.reshape(-1), self.wall.origin,
+                                  self.wall.upper, float(self.wall.spacing_m), np.array(self.wall.shape, dtype=np.int64),
+                                  np.ascontiguousarray(points, dtype=float))
+
+    def query_reference(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` by vectorised numpy (the test oracle of the compiled one)."""
         (d_wall, g_wall), (d_rigid, g_rigid) = sample_together((self.wall, self.rigid), points)
         # Free space = M_b minus M_r: d = max(d_wall, -d_rigid). Where M_b's bottom lies on the
         # ground the two tie; the ground wins (zero penetration, not the wall's allowance d_p).
@@ -413,6 +428,8 @@ def register_batch(
     chunks = [np.arange(start, min(start + config.batch_size, count)) for start in range(0, count, config.batch_size)]
     executor = executor if executor is not None else LocalExecutor(workers)
     shared = dict(inventory=inventory, space=space, ticr=method == "ticr", config=config, keep_fraction=keep_fraction)
+    if count and getattr(executor, "workers", 1) > 1:
+        _ready_kernels(stone_index[:1], T_world_stone[:1], shared)
     done = 0
     for chunk, result in zip(chunks, executor.map_shared(_register_chunk, ((stone_index[c], T_world_stone[c]) for c in chunks),
                                                           shared)):
@@ -422,6 +439,20 @@ def register_batch(
         if progress is not None:
             progress(done, count)
     return RegistrationBatch(**out)
+
+
+_kernels_ready = set()
+
+
+def _ready_kernels(stone_index: np.ndarray, T_world_stone: np.ndarray, shared: dict) -> None:
+    """Register one candidate here, once per process and method, before the batches go to worker
+    processes: numba then compiles the kernels (about 35 s on 2 cores, the first time on a
+    machine) or loads them from its cache (a second) in this process, and forked workers inherit
+    them instead of each compiling or loading its own."""
+    key = bool(shared["ticr"])
+    if key not in _kernels_ready:
+        _register_chunk((stone_index, T_world_stone), **shared)
+        _kernels_ready.add(key)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -645,6 +676,10 @@ active-set iterations, about 0.4 ms each, at 0.1 m, the contact voxel of Eq. 7).
 seeds of the planner benchmark's wall (keep 1/4, top 750 dropped in physics): 0.1 m 71.5 s of CPU
 and 214 survivors, 0.15 m 67.0 s / 203, 0.2 m 57.7 s / 248, 0.25 m 60.1 s / 224, 0.3 m 61.2 s /
 229; on 2048 other seeds 0.2 m 168 survivors of 512 against 159."""
+_SOFT_WEIGHT = 1e6
+"""Cost of a soft row's squared violation (metres^2) in the step's QP where the rows contradict:
+far above the fit's (the squared foot-point distances of a few hundred points), so that the
+least violation is found first."""
 _INITIAL_SLACK_M = 0.01
 """Rows with at most this slack at the current pose start the constraint generation."""
 _ROW_TOLERANCE_M = 1e-4
@@ -653,6 +688,9 @@ _CONSTRAINT_ROUNDS = 4
 """Rounds of constraint generation (the last solution is taken if rows are still violated)."""
 _RANK_PENETRATION_M = 0.01
 """Penetration beyond which a candidate ranks after every penetration-free one (ranked's default)."""
+_STEP_SETTINGS = dict(soft_weight=_SOFT_WEIGHT, initial_slack_m=_INITIAL_SLACK_M, row_tolerance_m=_ROW_TOLERANCE_M,
+                      rounds=_CONSTRAINT_ROUNDS, soft_voxel_m=_SOFT_VOXEL_M)
+"""The compiled step's settings (least_squares.constrained_steps), those of :func:`_step`."""
 _PENETRATION_PROGRESS_M = 1e-3
 """A reduction of the deepest penetration by less than this is no progress (stuck_iterations)."""
 
@@ -686,39 +724,135 @@ def _reverse_rows(tree, rigid_points: np.ndarray, fields: _PackedFields, half_ex
     can reach): rows (K, 6), phi (K,), points (K, 3), candidate b's in [bounds[b], bounds[b + 1])
     of the (B + 1,) bounds; every stone's field is interpolated in one pass.
 
-    A candidate's points stay together in one block, and its rotation is broadcast over the block
-    instead of gathered for every point: the same 3 x 3 products, so the same digits (one (n, 3) x
-    (3, 3) BLAS product would be faster, but BLAS may sum it in another order: OpenBLAS does under
-    valgrind). Rows are gathered with ``np.take`` (three times faster than fancy indexing of (K, 3)
-    rows with numpy 2.4). Together 32 % less time than gathering per point on the calls of 512
-    demo-wall candidates, with the same output to the last digit. Caching each candidate's
-    neighbours across iterations (queried with a margin, filtered to the ball again) saved
-    nothing: the tree query is a sixth of this function, and filtering the cached superset costs
-    as much.
+    The tree query is scipy's; the rest is one compiled loop over the found points
+    (:func:`_reverse_rows_kernel`), which makes none of the (K, 3) temporaries of the vectorised
+    version it replaced (2.4 s against 5.1 s under the profiler on 2048 planner-benchmark seeds,
+    most of the old time in gathering rows and rotating them block by block). Caching each
+    candidate's neighbours across iterations saved nothing: the tree query is a sixth of this
+    function.
     """
     c = T[:, :3, 3]
     R = np.ascontiguousarray(T[:, :3, :3])
     found = tree.query_ball_point(c, radius_m + reach_m, return_sorted=False)
     counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
     index = np.fromiter(itertools.chain.from_iterable(found), dtype=np.int64, count=int(counts.sum()))
-    owner = np.repeat(np.arange(len(T)), counts)
-    offset = np.take(rigid_points, index, axis=0) - np.repeat(c, counts, axis=0)  # q - c
-    local = _per_block(offset, counts, lambda block, b: np.matmul(block[:, None, :], R[b])[:, 0, :])  # R^T (q - c)
     # Only points within reach of the stone's box can reach the stone in one step.
-    limit = np.repeat(half_extents_m[stone_index] + reach_m[:, None], counts, axis=0)
-    inside = np.abs(local) <= limit
-    keep = np.flatnonzero(inside[:, 0] & inside[:, 1] & inside[:, 2])  # np.all(axis=1) is slower
-    index, offset, local, owner = index[keep], np.take(offset, keep, axis=0), np.take(local, keep, axis=0), owner[keep]
-    phi, gradient = fields.sample(stone_index[owner], local)
-    keep = np.flatnonzero(phi <= reach_m[owner])
-    index, offset, phi, owner = index[keep], np.take(offset, keep, axis=0), phi[keep], owner[keep]
-    counts = np.bincount(owner, minlength=len(T))
-    g = _per_block(np.take(gradient, keep, axis=0), counts, lambda block, b: np.einsum("ij,kj->ki", R[b], block))
-    rows = np.empty((len(g), 6))
-    _cross_into(offset, g, rows)
-    rows[:, 3:] = g
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    return rows, phi, np.take(rigid_points, index, axis=0), bounds
+    limit = half_extents_m[stone_index] + reach_m[:, None]
+    rows, phi, kept, owner_counts = _reverse_rows_kernel(
+        index, counts, rigid_points, np.ascontiguousarray(c), R, limit, np.asarray(reach_m, dtype=float), stone_index,
+        fields.values, fields.offset, fields.origin, fields.upper, fields.spacing_m, fields.shape)
+    bounds = np.concatenate([[0], np.cumsum(owner_counts)])
+    return rows, phi, np.take(rigid_points, kept, axis=0), bounds
+
+
+@numba.njit(cache=True)
+def _reverse_rows_kernel(index: np.ndarray, counts: np.ndarray, rigid_points: np.ndarray, c: np.ndarray, R: np.ndarray,
+                         limit: np.ndarray, reach_m: np.ndarray, field_of: np.ndarray, values: np.ndarray, offset: np.ndarray,
+                         origin: np.ndarray, upper: np.ndarray, spacing: np.ndarray,
+                         shape: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The loop of :func:`_reverse_rows` over candidate b's found points ``index`` (counts[b]
+    of them, in order): q - c into the stone's frame, the box test against ``limit``, the
+    stone's field (packed, :class:`_PackedFields`) and the reach test, the row. Returns rows
+    (K, 6), phi (K,), the kept points' indices (K,) and (B,) counts per candidate."""
+    total = len(index)
+    rows = np.empty((total, 6))
+    phi = np.empty(total)
+    kept = np.empty(total, dtype=np.int64)
+    owner_counts = np.zeros(len(counts), dtype=np.int64)
+    local = np.empty(3)
+    gradient = np.empty(3)
+    k = 0
+    position = 0
+    for b in range(len(counts)):
+        s = field_of[b]
+        for _ in range(counts[b]):
+            i = index[position]
+            position += 1
+            o0, o1, o2 = rigid_points[i, 0] - c[b, 0], rigid_points[i, 1] - c[b, 1], rigid_points[i, 2] - c[b, 2]
+            inside = True
+            for d in range(3):  # R^T (q - c)
+                local[d] = R[b, 0, d] * o0 + R[b, 1, d] * o1 + R[b, 2, d] * o2
+                inside = inside and abs(local[d]) <= limit[b, d]
+            if not inside:
+                continue
+            value = _trilinear_at(values, offset[s], origin[s], upper[s], spacing[s], shape[s], local, gradient)
+            if value > reach_m[b]:
+                continue
+            g0 = R[b, 0, 0] * gradient[0] + R[b, 0, 1] * gradient[1] + R[b, 0, 2] * gradient[2]
+            g1 = R[b, 1, 0] * gradient[0] + R[b, 1, 1] * gradient[1] + R[b, 1, 2] * gradient[2]
+            g2 = R[b, 2, 0] * gradient[0] + R[b, 2, 1] * gradient[1] + R[b, 2, 2] * gradient[2]
+            rows[k, 0] = o1 * g2 - o2 * g1  # (q - c) x g, then g
+            rows[k, 1] = o2 * g0 - o0 * g2
+            rows[k, 2] = o0 * g1 - o1 * g0
+            rows[k, 3], rows[k, 4], rows[k, 5] = g0, g1, g2
+            phi[k] = value
+            kept[k] = i
+            owner_counts[b] += 1
+            k += 1
+    return rows[:k], phi[:k], kept[:k], owner_counts
+
+
+@numba.njit(cache=True)
+def _free_space_kernel(wall: np.ndarray, rigid: np.ndarray, origin: np.ndarray, upper: np.ndarray, spacing: float,
+                       shape: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """:meth:`SearchSpace.query` point by point, both fields (flat, one grid) interpolated in
+    one compiled loop."""
+    count = len(points)
+    distance = np.empty(count)
+    normal = np.empty((count, 3))
+    on_rigid = np.empty(count, dtype=np.bool_)
+    g_wall = np.empty(3)
+    g_rigid = np.empty(3)
+    for i in range(count):
+        d_wall = _trilinear_at(wall, 0, origin, upper, spacing, shape, points[i], g_wall)
+        d_rigid = _trilinear_at(rigid, 0, origin, upper, spacing, shape, points[i], g_rigid)
+        rigid_wins = -d_rigid >= d_wall - spacing  # the ground wins a tie (query_reference)
+        on_rigid[i] = rigid_wins
+        if rigid_wins:
+            distance[i] = -d_rigid
+            g0, g1, g2 = -g_rigid[0], -g_rigid[1], -g_rigid[2]
+        else:
+            distance[i] = d_wall
+            g0, g1, g2 = g_wall[0], g_wall[1], g_wall[2]
+        norm = max(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12)
+        normal[i, 0], normal[i, 1], normal[i, 2] = g0 / norm, g1 / norm, g2 / norm
+    return distance, normal, on_rigid
+
+
+@numba.njit(cache=True)
+def _trilinear_at(values: np.ndarray, offset: int, origin: np.ndarray, upper: np.ndarray, spacing: float, shape: np.ndarray,
+                  point: np.ndarray, gradient: np.ndarray) -> float:  # pragma: no cover - compiled
+    """Value at ``point`` of the distance field stored flat in ``values[offset:]`` (its grid's
+    origin, last node, spacing and (3,) node counts), its gradient written into ``gradient``:
+    what DistanceField.sample gives one point (trilinear inside the box; outside, the value at
+    the nearest box point plus the distance to it, and the direction away from it)."""
+    p0, p1, p2 = point[0], point[1], point[2]
+    k0, k1, k2 = min(max(p0, origin[0]), upper[0]), min(max(p1, origin[1]), upper[1]), min(max(p2, origin[2]), upper[2])
+    u0, u1, u2 = (k0 - origin[0]) / spacing, (k1 - origin[1]) / spacing, (k2 - origin[2]) / spacing
+    i0, i1, i2 = min(np.int64(np.floor(u0)), shape[0] - 2), min(np.int64(np.floor(u1)), shape[1] - 2), min(
+        np.int64(np.floor(u2)), shape[2] - 2)
+    tx, ty, tz = u0 - i0, u1 - i1, u2 - i2
+    sy = shape[2]
+    sx = shape[1] * sy
+    base = offset + (i0 * shape[1] + i1) * sy + i2
+    c000, c100, c010, c110 = values[base], values[base + sx], values[base + sy], values[base + sx + sy]
+    c001, c101, c011, c111 = values[base + 1], values[base + sx + 1], values[base + sy + 1], values[base + sx + sy + 1]
+    x00, x10, x01, x11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011
+    c00, c10, c01, c11 = c000 + tx * x00, c010 + tx * x10, c001 + tx * x01, c011 + tx * x11
+    c0, c1 = c00 + ty * (c10 - c00), c01 + ty * (c11 - c01)
+    value = c0 + tz * (c1 - c0)
+    dx0, dx1 = x00 + ty * (x10 - x00), x01 + ty * (x11 - x01)
+    dy0, dy1 = c10 - c00, c11 - c01
+    gradient[0] = (dx0 + tz * (dx1 - dx0)) / spacing
+    gradient[1] = (dy0 + tz * (dy1 - dy0)) / spacing
+    gradient[2] = (c1 - c0) / spacing
+    o0, o1, o2 = p0 - k0, p1 - k1, p2 - k2
+    outside_sq = o0 * o0 + o1 * o1 + o2 * o2
+    if outside_sq > 0.0:
+        distance = np.sqrt(outside_sq)
+        value += distance
+        gradient[0], gradient[1], gradient[2] = o0 / distance, o1 / distance, o2 / distance
+    return value
 
 
 def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
@@ -732,15 +866,6 @@ def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     out[..., 1] -= a0 * b2
     np.multiply(a0, b1, out=out[..., 2])
     out[..., 2] -= a1 * b0
-
-
-def _per_block(values: np.ndarray, counts: np.ndarray, apply: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
-    """``apply(block, b)`` on each candidate b's block of (K, 3) ``values`` (counts[b] rows, in order)."""
-    out = np.empty_like(values)
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    for b in np.flatnonzero(counts):
-        out[bounds[b]:bounds[b + 1]] = apply(values[bounds[b]:bounds[b + 1]], b)
-    return out
 
 
 def _reverse_penetration(phi: np.ndarray, bounds: np.ndarray) -> np.ndarray:
@@ -793,11 +918,11 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     f = np.matmul(weighted.transpose(0, 2, 1), (weights * foot.d)[..., None])[..., 0]
     lost = ~foot.matched.any(axis=1)
     rmse = np.sqrt(np.where(foot.matched, foot.d**2, 0.0).sum(axis=1) / np.maximum(foot.matched.sum(axis=1), 1))
-    steps = np.zeros((len(idx), 6))
     if not ticr:
-        empty = np.zeros((0, 6))
-        for j in range(len(idx)):
-            steps[j] = _step(H[j], f[j], empty, np.zeros(0), np.zeros((0, 3)), None, 0.0, config.max_step_m, config)
+        steps, _ = constrained_steps(H, f, np.zeros((0, 6)), np.zeros(0), np.zeros((0, 3)),
+                                     np.zeros(len(idx) + 1, dtype=np.int64), np.zeros((len(idx), 3)),
+                                     np.zeros(len(idx), dtype=bool), np.zeros(len(idx)), step_m, config.max_step_rad,
+                                     **_STEP_SETTINGS)
         return steps, lost, np.zeros(len(idx)), rmse, np.zeros(len(idx), dtype=bool)
 
     balanced, axes, counts = _equilibria(foot, c, inventory.length_scale_m[stones], config)
@@ -831,10 +956,12 @@ def _group_steps(idx: np.ndarray, width: int, state: _ChunkState, *, stone_index
     p_flat = foot.p.reshape(-1, 3)
     points_all = np.take(np.concatenate([np.take(p_flat, fr, axis=0), np.take(p_flat, fw, axis=0), q_all]), order, axis=0)
     bounds = np.searchsorted(owner[order], np.arange(len(idx) + 1))
-    for j, b in enumerate(idx):
+    steps, failed = constrained_steps(H, f, A_all, b_all, points_all, bounds, axes, has_axis, state.phi[idx], step_m,
+                                      config.max_step_rad, **_STEP_SETTINGS)
+    for j in np.flatnonzero(failed):  # a soft QP the compiled solver could not resolve: DAQP
         lo, hi = bounds[j], bounds[j + 1]
         steps[j] = _step(H[j], f[j], A_all[lo:hi], b_all[lo:hi], points_all[lo:hi],
-                         axes[j] if has_axis[j] else None, state.phi[b], step_m[j], config)
+                         axes[j] if has_axis[j] else None, state.phi[idx[j]], step_m[j], config)
     penetration = np.maximum(np.where(valid & foot.on_rigid, foot.d, 0.0).max(axis=1),
                              _reverse_penetration(phi_all, reverse_bounds))
     return steps, lost, penetration, rmse, balanced
