@@ -227,30 +227,7 @@ def _passive_least_squares(columns: np.ndarray, index: np.ndarray, b: np.ndarray
             for d in range(m):
                 value += columns[index[i], d] * columns[index[j], d]
             gram[i, j] = value
-    factor = np.zeros((p, p))  # lower triangular, gram = factor factor^T
-    for i in range(p):
-        for j in range(i + 1):
-            value = gram[i, j]
-            for k in range(j):
-                value -= factor[i, k] * factor[j, k]
-            if i == j:
-                # Nearly dependent columns (the normal equations square the conditioning): a
-                # ridge of _CHOLESKY_PIVOT times the diagonal keeps the factor finite.
-                factor[i, i] = np.sqrt(max(value, _CHOLESKY_PIVOT * gram[i, i]))
-            else:
-                factor[i, j] = value / factor[j, j]
-    z = np.empty(p)
-    for i in range(p):  # forward, then back substitution
-        value = rhs[i]
-        for k in range(i):
-            value -= factor[i, k] * z[k]
-        z[i] = value / factor[i, i]
-    for i in range(p - 1, -1, -1):
-        value = z[i]
-        for k in range(i + 1, p):
-            value -= factor[k, i] * z[k]
-        z[i] = value / factor[i, i]
-    return z
+    return _spd_solve(gram, rhs, _CHOLESKY_PIVOT)
 
 
 @numba.njit(cache=True)
@@ -409,7 +386,7 @@ def _dual_active_set(H: np.ndarray, f: np.ndarray, G: np.ndarray, h: np.ndarray)
                     for i in range(n):
                         value += G[active[j], i] * HN[i, l]
                     S[j, l] = value
-            r[:q] = _spd_solve(S[:q, :q], Nh[:q])
+            r[:q] = _spd_solve(S[:q, :q], Nh[:q], 0.0)
             zn = 0.0
             hn = 0.0
             for i in range(n):
@@ -462,23 +439,27 @@ def _spd_inverse(H: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     for j in range(n):
         unit[:] = 0.0
         unit[j] = 1.0
-        out[:, j] = _spd_solve(H, unit)
+        out[:, j] = _spd_solve(H, unit, 0.0)
     return out
 
 
 @numba.njit(cache=True)
-def _spd_solve(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
-    """S^-1 rhs for a small symmetric positive definite S, by Cholesky."""
+def _spd_solve(S: np.ndarray, rhs: np.ndarray, pivot: float) -> np.ndarray:  # pragma: no cover - compiled
+    """S^-1 rhs for a small symmetric positive definite S (only its lower triangle is read), by
+    Cholesky, each pivot kept at least ``pivot`` times its diagonal entry (nearly singular S)."""
     q = len(rhs)
-    factor = np.zeros((q, q))
+    factor = np.zeros((q, q))  # lower triangular, S = factor factor^T
     for i in range(q):
         for j in range(i + 1):
             value = S[i, j]
             for k in range(j):
                 value -= factor[i, k] * factor[j, k]
-            factor[i, j] = np.sqrt(max(value, 1e-300)) if i == j else value / factor[j, j]
+            if i == j:
+                factor[i, i] = np.sqrt(max(value, pivot * S[i, i], 1e-300))
+            else:
+                factor[i, j] = value / factor[j, j]
     z = np.empty(q)
-    for i in range(q):
+    for i in range(q):  # forward, then back substitution
         value = rhs[i]
         for k in range(i):
             value -= factor[i, k] * z[k]
