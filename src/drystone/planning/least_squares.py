@@ -10,12 +10,20 @@ seeds): here both are compiled functions, called for a whole batch of candidates
 - :func:`nnls`: Lawson and Hanson's active-set NNLS ("Solving Least Squares Problems", 1974,
   ch. 23, algorithm NNLS), the method scipy's ``nnls`` implements (the test oracle).
 - :func:`quadratic_program`: min 1/2 x'Hx + f'x subject to A x <= b and lower <= x <= upper, for
-  positive definite H, by Lawson and Hanson's reduction of a least-squares problem with linear
-  inequality constraints (LSI, ch. 23, section 5) to a least-distance program (LDP, Theorem
-  23.4) and that to one NNLS. With ``soft_weight`` > 0 the rows A x <= b may be violated at a
-  quadratic cost of soft_weight / 2 per squared violation (a slack per row), so that where they
-  contradict each other their least-squares violation is found; the bounds always hold. DAQP,
-  with its soft constraints, is the test oracle.
+  positive semi-definite H (regularised), by the dual active-set method of Goldfarb and Idnani
+  (1983), which starts from the unconstrained minimum and adds the most violated constraint at a
+  time: few steps, since most of TICR's rows are far from active. With ``soft_weight`` w > 0 the
+  rows may be violated at a cost of w / 2 per squared violation, so that where they contradict
+  each other their least-squares violation is found; the bounds always hold. This soft cost is
+  drystone's (DAQP's soft constraints weigh differently: the two differ where rows contradict).
+  DAQP is the test oracle where the rows can hold.
+- :func:`constrained_steps` and :func:`nnls_residuals_of_groups`: a whole batch's steps (Eq. 8,
+  registration's constraint generation) and equilibrium residuals (Eq. 7) in one call.
+
+Everything is plain loops: numba compiles each numpy call inside a jitted function at a cost of
+1-4 s on this machine, and the first run on a machine compiles all of it (about 35 s on 2 cores;
+later runs load numba's on-disk cache in about a second). Each compiled call graph stays in this
+module: numba's cache does not notice a change in another module that a jitted function calls.
 """
 
 from __future__ import annotations
@@ -61,11 +69,8 @@ _SOFT_NEWTON_STEPS = 20
 """Cap on the Newton steps over the pieces of the soft rows' cost."""
 
 _FEASIBILITY_TOLERANCE = 1e-5
-"""quadratic_program: a row or bound violated by at most this much (the rows' units: metres for
-TICR) holds, and x is clipped into its bounds. The LDP recovers x as a ratio of NNLS residuals,
-which loses digits when the solution is far from the unconstrained optimum (about 1e-7 relative
-to |x| seen): far below what TICR resolves (its constraint generation adds rows violated by
-more than 1e-4 m)."""
+"""quadratic_program: soft rows violated by more than this count as violated (QP_SOFT_VIOLATED);
+far below what TICR resolves (its constraint generation adds rows violated by more than 1e-4 m)."""
 
 
 @numba.njit(cache=True)
