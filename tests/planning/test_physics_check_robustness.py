@@ -17,7 +17,7 @@ def setting():
     box = stone_from_mesh(mesh.vertices, mesh.faces, stone_id="box").stone
     ground = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
     parts = ConvexPartsCache()
-    config = RobustnessConfig(releases=4)
+    config = RobustnessConfig(releases=4, max_failures=3)  # every release dropped: failures are counted to 4
     return dict(box=box, ground=ground, parts=parts, config=config,
                 world=release_world(ground, parts, config=config))
 
@@ -45,12 +45,13 @@ def test_a_box_balanced_on_an_edge_falls_under_release_error(setting):
 
 def test_a_placement_that_passed_near_a_spot_where_one_fell_is_released_again_to_confirm(setting):
     """The edge-balanced box fails every release. With one first release and one failure allowed
-    it passes the first stage; near a spot in confirm_at its three confirming releases count too
-    (4 failures); far from every such spot, or with no failure allowed (rejected at once), it is
-    not released again (1)."""
+    it passes the first stage; near a spot in confirm_at its confirming releases count too: it
+    fails the first of them, a second failure, which rejects it (2; two allowed: 3; three: all
+    three confirming releases, 4); far from every such spot, or with no failure allowed (rejected
+    at once), it is not released again (1)."""
     box, edge = setting["box"], _on_its_edge(2.0)[None]
     near, far = ((2.1, 0.0, 0.3),), ((3.0, 0.0, 0.3),)
-    for max_failures, spots, expected in ((1, near, 4), (1, far, 1), (1, (), 1), (0, near, 1)):
+    for max_failures, spots, expected in ((1, near, 2), (2, near, 3), (3, near, 4), (1, far, 1), (1, (), 1), (0, near, 1)):
         config = RobustnessConfig(releases=1, confirm_releases=3, max_failures=max_failures, confirm_at=spots)
         failures = release_check(setting["world"], setting["ground"], [box], np.zeros(1, dtype=np.int64), edge,
                                  setting["parts"], rng=np.random.default_rng(0), config=config)
@@ -69,6 +70,28 @@ def test_a_box_perched_on_the_corner_of_another_falls_and_one_resting_on_it_does
     failures = release_check(world, scene, [box], np.zeros(2, dtype=np.int64), poses, setting["parts"],
                              rng=np.random.default_rng(1), config=setting["config"])
     assert failures[0] >= 3 and failures[1] == 0
+
+
+def test_a_rejected_placement_is_released_no_more_and_the_verdicts_do_not_change(setting):
+    """With no failure allowed, the first failed release decides: the edge-balanced box is
+    released once (1 failure) where all four releases fail. The errors are sampled before any
+    drop, so on the perched and resting boxes the verdicts equal those of dropping every release."""
+    box = setting["box"]
+    early = RobustnessConfig(releases=4, max_failures=0)
+    edge = release_check(release_world(setting["ground"], setting["parts"], config=early), setting["ground"], [box],
+                         np.zeros(1, dtype=np.int64), _on_its_edge(2.0)[None], setting["parts"],
+                         rng=np.random.default_rng(0), config=early)
+    assert edge.tolist() == [1]
+    scene = setting["ground"].with_stone(box, make_transform(np.eye(3), [2.0, 0.0, 0.15]))
+    poses = np.array([make_transform(np.eye(3), [x, 0.0, 0.45 + 1e-3]) for x in (2.3, 2.28, 2.25, 2.2, 2.0)])
+    counted = {}
+    for name, config in (("all", setting["config"]), ("early", early)):
+        world = release_world(scene, setting["parts"], config=config)
+        counted[name] = release_check(world, scene, [box], np.zeros(len(poses), dtype=np.int64), poses, setting["parts"],
+                                      rng=np.random.default_rng(3), config=config)
+    assert (counted["all"] > 1).any() and counted["all"][-1] == 0  # some fail repeatedly, the centred one never
+    assert np.all(counted["early"] <= 1)
+    assert ((counted["all"] > 0) == (counted["early"] > 0)).all()
 
 
 def test_releases_back_off_clear_of_the_scene(setting):

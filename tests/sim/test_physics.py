@@ -128,6 +128,20 @@ def test_drops_are_bit_identical_across_worlds_repeats_and_pickling():
     assert a.simulated_s == c.simulated_s and a.reason == c.reason
 
 
+def test_prepared_models_compile_once_and_drop_as_the_lazily_compiled_ones():
+    """`prepare` compiles each new shape once (a second call compiles nothing, a moved body is the
+    same shape) and the drops equal those of a world that compiles on first use."""
+    tilted = box(HALF[2] + 0.015, R=rotation_about_axis([1.0, 1.0, 0.0], np.radians(3.0)))
+    other = RigidBody.box("other", HALF * [1.5, 1.0, 1.0], mass_kg=1.5 * MASS_KG, T_world_body=make_transform(None, [0.0, 0.0, 0.2]))
+    config = PhysicsConfig(stop_when_moved=False)
+    with PhysicsWorld.from_height_field(flat_ground(), config=config) as prepared, \
+            PhysicsWorld.from_height_field(flat_ground(), config=config) as lazy:
+        assert prepared.prepare([tilted, other]) == 2
+        assert prepared.prepare([other, tilted.with_pose(make_transform(None, [0.5, 0.0, 0.3]))]) == 0
+        for body in (tilted, other):
+            assert np.array_equal(prepared.drop(body).T_world_body_final, lazy.drop(body).T_world_body_final)
+
+
 def test_settle_keeps_a_stack_of_two_boxes_stacked(flat_world):
     lower = RigidBody.box("lower", [0.3, 0.2, 0.1], mass_kg=2 * MASS_KG, T_world_body=make_transform(t=[0, 0, 0.105]))
     upper = box(0.2 + HALF[2] + 0.01, x=0.05, name="upper")

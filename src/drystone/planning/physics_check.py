@@ -98,12 +98,17 @@ def check_candidates(
     executor: Executor | None = None,
     progress: Callable[[int, int], None] | None = None,
     lift: Lift | None = None,
+    prepare: bool = False,
 ) -> list[DropResult]:
     """Drop each candidate (stone ``stones[stone_index[i]]`` at ``T_world_stone[i]``) in ``world``.
 
     The drops run on ``executor`` (default: ``workers`` local processes, each rebuilding the world
     from its inputs); the results are the same as in one process, in input order. ``progress``
     gets (done, total). With ``lift``, each pose is first backed off by it, where the drop runs.
+    With ``prepare``, the world first compiles in this process the models of the stones it lacks
+    (`PhysicsWorld.prepare`): a world used for many small batches (the robustness rounds) then
+    compiles each stone once, and forked workers inherit the models instead of compiling them
+    again for every batch.
     """
     stone_index = np.asarray(stone_index, dtype=np.int64)
     T_world_stone = np.asarray(T_world_stone, dtype=float)
@@ -114,6 +119,8 @@ def check_candidates(
     bodies = {int(i): RigidBody.from_stone(stones[int(i)], np.eye(4), convex_parts=parts(stones[int(i)]))
               for i in np.unique(stone_index)}
     executor = executor if executor is not None else LocalExecutor(workers)
+    if prepare:
+        world.prepare(list(bodies.values()))
     count = len(stone_index)
     size = max(1, min(_DROP_CHUNK, -(-count // max(1, getattr(executor, "workers", 1)))))
     # Chunks of candidates of few stones: a world compiles one model per stone it drops (about
@@ -423,12 +430,20 @@ def release_check(
 ) -> np.ndarray:
     """(N,) int64: how many releases of each placement failed: ``config.releases`` of each, then
     ``config.confirm_releases`` more of those that had failed at most ``config.max_failures`` and
-    lie within ``config.confirm_within_m`` of a point of ``config.confirm_at``.
+    lie within ``config.confirm_within_m`` of a point of ``config.confirm_at``. A placement is
+    released no more once it has failed more than ``config.max_failures`` times (its verdict is
+    then known), so a count above ``max_failures`` means "rejected", not how many of all its
+    releases would have failed.
 
     Each release: the planned pose ``T_world_stone[i]`` moved by sampled execution error
     (`perturbed_pose`), backed off vertically until it clears the scene's ground and placed stones
     (`back_off`), dropped in ``world`` (:func:`release_world`: its thresholds are the failure
-    thresholds); failed = passed a threshold or the solver diverged.
+    thresholds); failed = passed a threshold or the solver diverged. Every release's error is
+    sampled before any is dropped, in the same order whichever are dropped, so the verdicts do
+    not depend on which releases were skipped. The releases run one after another in batches
+    (the first release of every placement, then the second of those not yet rejected, ...):
+    on the planner benchmark about half of the checked placements fail, most at their first
+    release.
     """
     stone_index = np.asarray(stone_index, dtype=np.int64)
     T_world_stone = np.asarray(T_world_stone, dtype=float)
@@ -441,13 +456,17 @@ def release_check(
                 ground=HeightField.from_mesh(scene.ground_vertices, scene.ground_faces), config=config.execution)
 
     def release(which: np.ndarray, releases: int) -> None:
-        poses = np.empty((len(which) * releases, 4, 4))
+        poses = np.empty((len(which), releases, 4, 4))
         for j, i in enumerate(which):
             for k in range(releases):
-                poses[j * releases + k] = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
-        drops = check_candidates(world, stones, np.repeat(stone_index[which], releases), poses, parts, executor=executor,
-                                 lift=lift)
-        failures[which] += np.array([not d.survived for d in drops], dtype=bool).reshape(len(which), releases).sum(axis=1)
+                poses[j, k] = perturbed_pose(T_world_stone[i], rng=rng, config=config.execution)
+        for k in range(releases):
+            open_ = np.flatnonzero(failures[which] <= config.max_failures)
+            if not len(open_):
+                break
+            drops = check_candidates(world, stones, stone_index[which[open_]], poses[open_, k], parts, executor=executor,
+                                     lift=lift, prepare=True)
+            failures[which[open_]] += np.array([not d.survived for d in drops], dtype=np.int64)
 
     release(np.arange(len(stone_index)), config.releases)
     passed = np.flatnonzero(failures <= config.max_failures)

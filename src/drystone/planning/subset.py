@@ -24,6 +24,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from drystone.errors import InputError
@@ -61,9 +62,13 @@ class SubsetConfig:
     mip_relative_gap: float = 1e-6
     """HiGHS stops when its incumbent is within this relative gap of its bound (its default,
     1e-4, could return a subset 0.01 % short of the optimum)."""
-    max_exact_candidates: int = 5000
-    """Above this many candidates the heuristic is used directly (the integer program's model
-    alone grows with the conflicts, and one planning iteration yields a few thousand at most)."""
+    max_exact_candidates: int = 1500
+    """Above this many candidates the heuristic is used directly. Measured on the planner
+    benchmark's survivors (2142 candidates, 432,142 conflicts), the top n by fitness: HiGHS proved
+    the optimum of 300 in 0.4 s (12 % above the heuristic's total), of 600 in 0.6 s (equal), of
+    1000 in 4.3 s (3 % above); of 1500 it had no better answer than the heuristic's at the 5 s
+    budget, nor of all 2142 after 20 s. With 5000, each planner iteration spent those 5 s for
+    nothing."""
     local_search_rounds: int = 200
     """Improving moves the heuristic's local search makes at most."""
     rmse_weight: float = 0.3
@@ -597,9 +602,10 @@ def _clique_cover(edges: np.ndarray, count: int) -> list[np.ndarray]:
     edges' order, by common neighbours, highest degree first and the lowest index on ties).
     Isolated candidates belong to no clique.
 
-    Dense boolean rows make each growth step one vector operation: the same cliques as growing
-    Python sets, which took 24 s on a freestanding-wall iteration's 2,619 survivors (1.08 M
-    conflicts, 213 cliques) and more than 20 min on the next one's. Past
+    Compiled (`_clique_cover_kernel`) on dense boolean rows: the same cliques as growing Python
+    sets, which took 24 s on a freestanding-wall iteration's 2,619 survivors (1.08 M conflicts,
+    213 cliques) and more than 20 min on the next one's; numpy on the dense rows took 4.4 s on the
+    planner benchmark's 2,142 survivors (432,142 conflicts, 1,894 cliques), compiled 0.6 s. Past
     ``_DENSE_CLIQUE_COVER_LIMIT`` candidates (n^2 bytes twice) the sets are used."""
     if len(edges) == 0:
         return []
@@ -608,29 +614,69 @@ def _clique_cover(edges: np.ndarray, count: int) -> list[np.ndarray]:
     adjacent = np.zeros((count, count), dtype=bool)
     adjacent[edges[:, 0], edges[:, 1]] = True
     adjacent[edges[:, 1], edges[:, 0]] = True
-    degree = adjacent.sum(axis=1)
-    uncovered = np.triu(adjacent, k=1)  # edge (i, j), i < j, not yet in a clique
-    cliques = []
-    for i in np.flatnonzero(uncovered.any(axis=1)):
-        row = uncovered[i]
+    members, ends = _clique_cover_kernel(adjacent, adjacent.sum(axis=1).astype(np.int64))
+    return [np.sort(clique) for clique in np.split(members, ends[:-1])]
+
+
+@numba.njit(cache=True)
+def _clique_cover_kernel(adjacent, degree):
+    """`_clique_cover` on the (n, n) bool ``adjacent`` with ``degree`` (n,) int64: (members of
+    every clique, in the order added, one after another; (K,) the end of each in it). Plain loops
+    (numba compiles each numpy call inside at a cost)."""
+    n = adjacent.shape[0]
+    uncovered = np.zeros((n, n), dtype=np.bool_)  # edge (i, j), i < j, not yet in a clique
+    for i in range(n):
+        for j in range(i + 1, n):
+            uncovered[i, j] = adjacent[i, j]
+    members = np.empty(max(n, 16), dtype=np.int64)
+    ends = np.empty(16, dtype=np.int64)
+    used = 0
+    cliques = 0
+    common = np.empty(n, dtype=np.int64)  # the candidates adjacent to every member so far
+    for i in range(n):
+        j = i + 1
         while True:
-            found = np.flatnonzero(row)
-            if len(found) == 0:
+            while j < n and not uncovered[i, j]:  # the first edge of row i not yet covered
+                j += 1
+            if j >= n:
                 break
-            j = int(found[0])
-            clique = [int(i), j]
-            common = adjacent[i] & adjacent[j]
-            while True:
-                members = np.flatnonzero(common)
-                if len(members) == 0:
-                    break
-                k = int(members[np.argmax(degree[members])])  # argmax: the first, the lowest index, on ties
-                clique.append(k)
-                common &= adjacent[k]
-            members = np.array(sorted(clique), dtype=np.int64)
-            uncovered[np.ix_(members, members)] = False
-            cliques.append(members)
-    return cliques
+            start = used
+            if used + n > len(members):
+                grown = np.empty(2 * len(members) + n, dtype=np.int64)
+                grown[:used] = members[:used]
+                members = grown
+            members[used] = i
+            members[used + 1] = j
+            used += 2
+            size = 0
+            for v in range(n):
+                if adjacent[i, v] and adjacent[j, v]:
+                    common[size] = v
+                    size += 1
+            while size > 0:
+                best = 0
+                for c in range(1, size):  # the highest degree, the lowest index on ties
+                    if degree[common[c]] > degree[common[best]]:
+                        best = c
+                k = common[best]
+                members[used] = k
+                used += 1
+                kept = 0
+                for c in range(size):
+                    if adjacent[k, common[c]]:
+                        common[kept] = common[c]
+                        kept += 1
+                size = kept
+            for a in range(start, used):
+                for b in range(start, used):
+                    uncovered[members[a], members[b]] = False
+            if cliques == len(ends):
+                grown_ends = np.empty(2 * len(ends), dtype=np.int64)
+                grown_ends[:cliques] = ends[:cliques]
+                ends = grown_ends
+            ends[cliques] = used
+            cliques += 1
+    return members[:used].copy(), ends[:cliques].copy()
 
 
 _DENSE_CLIQUE_COVER_LIMIT = 12_000

@@ -505,6 +505,20 @@ class PhysicsWorld:
         return PushResult(kind=kind, force_N=onset, detected_force_N=detected,
                           max_force_N=applied, slip_m=slip, rotation_deg=rotation, simulated_s=steps * dt)
 
+    def prepare(self, bodies: Sequence[RigidBody]) -> int:
+        """Compile now the single-body models that `drop` would compile for ``bodies``' shapes
+        (those not cached yet). Worker processes forked afterwards inherit them (with a spawned
+        worker, which receives the world pickled, they are compiled again there). Returns how
+        many were compiled."""
+        self._check_open()
+        compiled = 0
+        for body in bodies:
+            if not isinstance(body, RigidBody):
+                raise InputError(f"bodies must be RigidBody, got {type(body).__name__}")
+            compiled += body._shape_key not in self._models
+            self._model_for(body)
+        return compiled
+
     def close(self) -> None:
         """Drop every compiled model; further calls raise DrystoneError."""
         self._models.clear()
