@@ -420,3 +420,33 @@ def test_the_grip_utilisation_checks_its_inputs():
         grip_utilisation(contacts, normals, np.zeros(3), 1.0, down, **{**options, "squeeze_n": 0.0})
     with pytest.raises(InputError, match="spins must be a positive integer"):
         scan_gravity_ee(np.eye(3), spins=0)
+
+
+def test_the_compiled_box_test_and_first_cut_agree_with_the_gripper_boxes(rng):
+    """`_evaluate`'s compiled collision test finds a point exactly when `points_in_gripper` does
+    (points on the box faces count), and `sample_grasps`' first cut keeps every point of the
+    footprint, for every rotation and slide."""
+    from drystone.grasping import grasp
+    from drystone.grasping.gripper import points_in_gripper
+
+    gripper = GripperConfig()
+    centres, half = gripper_boxes(gripper, 0.6)
+    corners = centres[:, None, :] + half[:, None, :] * np.array([[1, 1, 1], [-1, 1, -1], [1, -1, 1]])  # on the faces
+    for _ in range(200):
+        points = rng.uniform(-0.6, 0.6, (int(rng.integers(0, 6)), 3))
+        if rng.random() < 0.2:
+            points = np.vstack([points, corners.reshape(-1, 3)[rng.integers(0, 9, 1)]])
+        expected = bool(points_in_gripper(points, gripper, 0.6, margin_m=0.02).any()) if len(points) else False
+        assert grasp._any_in_boxes(points, centres, half + 0.02) == expected
+
+    points = rng.uniform(-2.0, 2.0, (5000, 3))
+    near = rng.choice(len(points), 3000, replace=False)
+    frames = np.array([rotation_about_axis(rng.normal(size=3), rng.uniform(0, np.pi)) for _ in range(4)])
+    slides = rng.uniform(-0.5, 0.5, 4)
+    point = np.array([0.1, -0.2, 0.3])
+    cut = grasp._footprint_first_cut(points, near, point, frames, slides, 0.3, 0.9)
+    for r, R in enumerate(frames):
+        local = (points[near] - (point + slides[r] * R[:, 0])) @ R
+        inside = (np.abs(local[:, 0]) <= 0.3 - 1e-9) & (np.abs(local[:, 1]) <= 0.9 - 1e-9)
+        assert inside.any() and np.all(cut[r][inside])
+        assert np.all(np.abs(local[cut[r], 0]) <= 0.3 + 1e-9) and np.all(np.abs(local[cut[r], 1]) <= 0.9 + 1e-9)

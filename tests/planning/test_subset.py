@@ -136,6 +136,27 @@ def test_conflicts_by_probe_clusters_are_those_of_every_probe(boxes, monkeypatch
     assert 0 < len(face_to_face & set(map(tuple, every.tolist()))) < 20
 
 
+def test_compiled_field_lookup_is_the_distance_fields_own(boxes):
+    """The intersection kernel looks stone fields up itself: inside the grid, outside it (the
+    border value plus the distance to the grid box) and on its last nodes, the values are those
+    of DistanceField.sample (to rounding)."""
+    from drystone.planning import subset
+
+    stones = [boxes[0], boxes[2]]
+    probes = {s: subset._probe_points(stone, SubsetConfig()) for s, stone in enumerate(stones)}
+    bounds = {s: np.array([p.min(axis=0), p.max(axis=0)]) for s, p in probes.items()}
+    tables = subset._ProbeTables.of(stones, probes, bounds, 0.01)
+    rng = np.random.default_rng(3)
+    for s, stone in enumerate(stones):
+        field_ = stone.distance_field
+        points = np.concatenate([rng.uniform(field_.origin - 0.5, field_.upper + 0.5, (500, 3)), field_.box_corners])
+        expected = field_.sample(points)[0]
+        got = [subset._field_value(*p, s, tables.values, tables.value_start, tables.shape, tables.origin, tables.upper,
+                                   tables.spacing) for p in points]
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)  # rounding only
+        assert np.any(expected < 0) and np.any(expected > 0.3)
+
+
 def test_conflicts_split_over_workers_are_the_same(boxes, monkeypatch):
     from drystone.planning import subset
 

@@ -74,6 +74,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.optimize import nnls
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -459,6 +460,38 @@ def evaluate_grasp(T_world_ee: np.ndarray, opening_m: float, target: GraspTarget
                      T_world_base)
 
 
+@numba.njit(cache=True)
+def _any_in_boxes(points: np.ndarray, centres: np.ndarray, half: np.ndarray) -> bool:
+    """Some point (N, 3) lies in some axis-aligned box (centre (K, 3), half extents (K, 3), faces
+    included): the test of `points_in_gripper`, stopping at the first point found (`_evaluate`
+    runs it on every hypothesis; with numpy it was a third of grasp planning on a site's map)."""
+    for i in range(points.shape[0]):
+        for b in range(centres.shape[0]):
+            if (abs(points[i, 0] - centres[b, 0]) <= half[b, 0] and abs(points[i, 1] - centres[b, 1]) <= half[b, 1]
+                    and abs(points[i, 2] - centres[b, 2]) <= half[b, 2]):
+                return True
+    return False
+
+
+@numba.njit(cache=True)
+def _footprint_first_cut(points: np.ndarray, near: np.ndarray, point: np.ndarray, frames: np.ndarray, slides: np.ndarray,
+                         half_x: float, half_y: float) -> np.ndarray:
+    """(R, N) bool: which of ``points[near]`` lie within ``half_x`` of the EE x axis (shifted by
+    ``slides[r]``) and ``half_y`` of its y axis, for each rotation ``frames`` (R, 3, 3) about
+    ``point``: `sample_grasps`' rough footprint, in one pass instead of moving the neighbourhood
+    (often 10^5 map points) once per rotation."""
+    out = np.zeros((frames.shape[0], len(near)), dtype=np.bool_)
+    for n in range(len(near)):
+        dx = points[near[n], 0] - point[0]
+        dy = points[near[n], 1] - point[1]
+        dz = points[near[n], 2] - point[2]
+        for r in range(frames.shape[0]):
+            x = dx * frames[r, 0, 0] + dy * frames[r, 1, 0] + dz * frames[r, 2, 0] - slides[r]
+            y = dx * frames[r, 0, 1] + dy * frames[r, 1, 1] + dz * frames[r, 2, 1]
+            out[r, n] = abs(x) <= half_x and abs(y) <= half_y
+    return out
+
+
 def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_index: np.ndarray,
               obstacles_ee: np.ndarray, target: GraspTarget, gripper: GripperConfig, config: GraspConfig,
               arm: ArmConfig | None, T_world_base: np.ndarray | None, *, centre: bool = False) -> GraspCheck:
@@ -485,18 +518,11 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
     centres, half = gripper_boxes(g, opening_m)
     # Obstacles: none within the margin of a box, none in the volume the jaws sweep when closing.
     if len(obstacles_ee):
-        bad = np.zeros(len(obstacles_ee), dtype=bool)
-        for box_centre, h in zip(centres, half):
-            bad |= np.all(np.abs(obstacles_ee - box_centre) <= h + margin, axis=1)
-        between = ((np.abs(obstacles_ee[:, 0]) <= 0.5 * g.jaw_width_m) & (np.abs(obstacles_ee[:, 1]) <= 0.5 * opening_m)
-                   & (np.abs(obstacles_ee[:, 2]) <= 0.5 * g.jaw_height_m))
-        if np.any(bad | between):
+        swept = np.array([[0.0, 0.0, 0.0]]), np.array([[0.5 * g.jaw_width_m, 0.5 * opening_m, 0.5 * g.jaw_height_m]])
+        if _any_in_boxes(obstacles_ee, np.vstack([centres, swept[0]]), np.vstack([half + margin, swept[1]])):
             return GraspCheck(ok=False, reason="collision", grasp=None)
     # The object itself may touch the gripper only through the jaws' closing (never the boxes).
-    inside = np.zeros(len(object_ee), dtype=bool)
-    for box_centre, h in zip(centres, half):
-        inside |= np.all(np.abs(object_ee - box_centre) <= h, axis=1)
-    if np.any(inside):
+    if _any_in_boxes(object_ee, centres, half):
         return GraspCheck(ok=False, reason="collision", grasp=None)
 
     region = ((np.abs(object_ee[:, 0]) <= 0.5 * g.jaw_width_m) & (np.abs(object_ee[:, 1]) < 0.5 * opening_m)
@@ -759,6 +785,12 @@ def descend(points_local: np.ndarray, gripper: GripperConfig, opening_m: float, 
     return float(stops.max()) + margin_m * (1 + 1e-6) + 1e-9 if len(stops) else -math.inf
 
 
+_FIRST_CUT_SLACK_M = 1e-6
+"""`sample_grasps`' first cut of the footprint (the neighbourhood turned about the sample point
+once for all rotations) keeps points this much outside it: far more than rounding, so the exact
+test after it sees every point it would have seen."""
+
+
 def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: GripperConfig = _GRIPPER,
                   config: GraspConfig = GraspConfig(), arm: ArmConfig | None = None,
                   T_world_base: np.ndarray | None = None, keep: int | None = None,
@@ -794,17 +826,26 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
         near = np.asarray(tree.query_ball_point(point, 2 * reach_radius + 0.5 * gripper.max_opening_m
                                                 + config.collision_margin_m), dtype=np.int64)
         is_object = near < n_object
+        slides = np.zeros(config.rotations)
+        if slide_onto_centroid:
+            # along the jaw width onto the centroid (within the neighbourhood queried above)
+            slides = np.array([np.clip((target.centroid_world - point) @ frames[s, r, :, 0], -reach_radius, reach_radius)
+                               for r in range(config.rotations)])
+        # A first cut of the footprint test below, every rotation in one pass over the
+        # neighbourhood: its points are then moved into the EE frame and tested exactly as before.
+        rough_all = _footprint_first_cut(everything, near, point, frames[s], slides, half_x + _FIRST_CUT_SLACK_M,
+                                         half_y + _FIRST_CUT_SLACK_M)
         for r in range(config.rotations):
             R = frames[s, r]
             origin = point
             if slide_onto_centroid:
-                # along the jaw width onto the centroid (within the neighbourhood queried above)
-                slide = float(np.clip((target.centroid_world - point) @ R[:, 0], -reach_radius, reach_radius))
-                origin = point + slide * R[:, 0]
-            local = (everything[near] - origin) @ R
+                origin = point + float(slides[r]) * R[:, 0]
+            rough = np.flatnonzero(rough_all[r])
+            local = (everything[near[rough]] - origin) @ R
             # only points within the gripper's widest footprint can touch it
             footprint = ((np.abs(local[:, 0]) <= half_x) & (np.abs(local[:, 1]) <= half_y))
-            local, local_object, local_near = local[footprint], is_object[footprint], near[footprint]
+            local, local_object, local_near = local[footprint], is_object[rough][footprint], near[rough][footprint]
+            object_local, obstacle_local, object_near = local[local_object], local[~local_object], local_near[local_object]
             for opening in gripper.openings_m():
                 hypotheses += 1
                 height = descend(local, gripper, float(opening), margin_m=config.collision_margin_m)
@@ -812,9 +853,8 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                 T = np.eye(4)
                 T[:3, :3] = R
                 T[:3, 3] = origin + R @ shift
-                check = _evaluate(T, float(opening), local[local_object] - shift, local_near[local_object],
-                                  local[~local_object] - shift, target, gripper, config, arm, T_world_base,
-                                  centre=True)
+                check = _evaluate(T, float(opening), object_local - shift, object_near, obstacle_local - shift, target,
+                                  gripper, config, arm, T_world_base, centre=True)
                 if check.ok:
                     grasps.append(check.grasp)
                 else:

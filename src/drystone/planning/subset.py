@@ -9,7 +9,8 @@ meshes intersect. That is a maximum-weight independent set on the conflict graph
 1. :func:`candidate_conflicts` builds the graph's edges. Intersection is decided without new
    mesh distance queries: probe points on candidate a's low-resolution surface are moved into
    candidate b's stone frame and looked up in b's own distance field from digitization (and the
-   other way round); a bounding-sphere test on a KD-tree of the centroids skips far pairs.
+   other way round); a bounding-sphere test on a KD-tree of the centroids skips far pairs, and
+   the lookups are compiled (numba), each pair stopping at its first probe found inside.
 2. :func:`candidate_fitness` scores each candidate v_i from its registration, classifier
    probability, contacts and height (the paper does not define v_i; see `SubsetConfig`).
 3. :func:`select_subset` solves the set exactly as a binary integer program with HiGHS
@@ -198,9 +199,9 @@ def candidate_conflicts(
         apart = np.any((lower_w[near[:, 0]] > upper_w[near[:, 1]]) | (lower_w[near[:, 1]] > upper_w[near[:, 0]]), axis=1)
         near = near[~apart]
     if len(near):
-        clusters = {s: _ProbeClusters.of(p) for s, p in probes.items() if len(p) >= _CLUSTERED_PROBES}
-        shared = dict(stones=stones, stone_index=stone_index, T_world_stone=T_world_stone, probes=probes, boxes=boxes,
-                      clusters=clusters, config=config)
+        tables = _ProbeTables.of(stones, probes, boxes, config.intersection_tolerance_m)
+        shared = dict(stone_index=stone_index, T_world_stone=T_world_stone, tables=tables,
+                      tolerance=config.intersection_tolerance_m)
         workers = getattr(executor, "workers", 1) if executor is not None else 1
         if workers > 1 and len(near) >= _PARALLEL_PAIRS:
             parts = 2 * workers  # interleaved: crowded spots (runs of neighbouring pairs) are shared out
@@ -217,59 +218,111 @@ def candidate_conflicts(
     return out.astype(np.int64)
 
 
-def _intersecting(near: np.ndarray, *, stones: Sequence[Stone], stone_index: np.ndarray, T_world_stone: np.ndarray,
-                  probes: dict[int, np.ndarray], boxes: dict[int, np.ndarray], clusters: dict[int, _ProbeClusters],
-                  config: SubsetConfig) -> np.ndarray:
+def _intersecting(near: np.ndarray, *, stone_index: np.ndarray, T_world_stone: np.ndarray, tables: _ProbeTables,
+                  tolerance: float) -> np.ndarray:
     """(M,) bool: the pairs ``near`` (M, 2) whose candidates intersect (`candidate_conflicts`).
     Pairs are independent: any split of them gives the same answers."""
-    # Test both directions: probes of a in b's field and of b in a's field. First a's centroid
-    # alone, where it lies inside a (crowded candidates sit inside each other), then every
-    # 16th probe (most other overlapping pairs show it there), then the rest with all of them.
-    # A hit of an earlier pass is a hit of the answer, so only the misses go on. On a
-    # freestanding-wall iteration's 2,619 survivors (1.08 M conflicts, the same with and
-    # without the centroid pass): 44 s without it, 21 s with it.
-    origin = np.zeros((1, 3))
-    tolerance = config.intersection_tolerance_m
-    centred = {s: origin for s in probes if float(stones[s].distance_field.sample(origin)[0][0]) < -tolerance}
-    coarse = {s: p[::_COARSE_PROBE_STRIDE] for s, p in probes.items()}
-    hit = np.zeros(len(near), dtype=bool)
-    has_centre = np.isin(stone_index, list(centred))
-    for first, second in ((0, 1), (1, 0)):
-        rest = np.flatnonzero(~hit & has_centre[near[:, first]])
-        hit[rest] = _probes_inside(stones, stone_index, T_world_stone, centred, boxes, near[rest, first],
-                                   near[rest, second], config)
-    for probe_set, probe_clusters in ((coarse, {}), (probes, clusters)):
-        for first, second in ((0, 1), (1, 0)):
-            rest = np.flatnonzero(~hit)
-            hit[rest] = _probes_inside(stones, stone_index, T_world_stone, probe_set, boxes, near[rest, first],
-                                       near[rest, second], config, clusters=probe_clusters)
-    return hit
+    near = np.ascontiguousarray(near, dtype=np.int64)
+    return _intersecting_kernel(near[:, 0].copy(), near[:, 1].copy(), stone_index, np.ascontiguousarray(T_world_stone),
+                                tables.points, tables.point_start, tables.cluster_centres, tables.cluster_radii,
+                                tables.cluster_first, tables.cluster_last, tables.cluster_start, tables.values,
+                                tables.value_start, tables.shape, tables.origin, tables.upper, tables.spacing,
+                                tables.box_lower, tables.box_upper, tables.centred, float(tolerance), _COARSE_PROBE_STRIDE,
+                                _SQRT3, _CERTIFICATE_SLACK_M)
 
 
 @dataclass(frozen=True)
-class _ProbeClusters:
-    """A stone's probe points grouped by a grid of `_CLUSTER_CELL_M` cells (stone frame): each
-    cluster's centre (mean) and radius (farthest member), for `_probes_inside`'s certificate."""
+class _ProbeTables:
+    """The used stones' probe points, probe clusters and distance fields packed into flat arrays
+    for `_intersecting_kernel`, each indexed by stone (the inventory's index; unused stones have
+    empty ranges)."""
 
-    labels: np.ndarray
-    """(P,) cluster of each probe point."""
-    centres: np.ndarray
-    """(C, 3)."""
-    radii: np.ndarray
-    """(C,)."""
+    points: np.ndarray
+    """(P, 3) every used stone's probe points (stone frame), one stone after another; those of a
+    stone with clusters grouped by cluster."""
+    point_start: np.ndarray
+    """(S + 1,) stone s's probes are points[point_start[s]:point_start[s + 1]]."""
+    cluster_centres: np.ndarray
+    """(C, 3) the centre (mean) of each probe cluster, a grid of `_CLUSTER_CELL_M` cells."""
+    cluster_radii: np.ndarray
+    """(C,) the distance of a cluster's farthest member from its centre."""
+    cluster_first: np.ndarray
+    """(C,) a cluster's members are points[cluster_first[c]:cluster_last[c]]."""
+    cluster_last: np.ndarray
+    cluster_start: np.ndarray
+    """(S + 1,) stone s's clusters are cluster_start[s]:cluster_start[s + 1] (none: probes tested one by one)."""
+    values: np.ndarray
+    """(V,) float32 every used stone's distance field values, flat, one after another."""
+    value_start: np.ndarray
+    """(S,) where stone s's field starts in ``values``."""
+    shape: np.ndarray
+    """(S, 3) int64 nodes of each field along x, y, z."""
+    origin: np.ndarray
+    """(S, 3) each field's node (0, 0, 0)."""
+    upper: np.ndarray
+    """(S, 3) each field's last node."""
+    spacing: np.ndarray
+    """(S,) each field's node spacing."""
+    box_lower: np.ndarray
+    """(S, 3) stone-frame bounding box of the full mesh and the probes: nothing outside is inside."""
+    box_upper: np.ndarray
+    centred: np.ndarray
+    """(S,) bool: the stone's centroid lies deeper than the tolerance inside it (tested first)."""
 
     @classmethod
-    def of(cls, points: np.ndarray) -> _ProbeClusters:
-        _, labels = np.unique(np.floor(points / _CLUSTER_CELL_M).astype(np.int64), axis=0, return_inverse=True)
-        labels = labels.reshape(-1)
-        sizes = np.bincount(labels)
-        centres = np.zeros((len(sizes), 3))
-        np.add.at(centres, labels, points)
-        centres /= sizes[:, None]
-        radii = np.zeros(len(sizes))
-        np.maximum.at(radii, labels, np.linalg.norm(points - centres[labels], axis=1))
-        return cls(labels=labels, centres=centres, radii=radii)
+    def of(cls, stones: Sequence[Stone], probes: dict[int, np.ndarray], boxes: dict[int, np.ndarray],
+           tolerance: float) -> _ProbeTables:
+        count = len(stones)
+        points, point_start = [], np.zeros(count + 1, dtype=np.int64)
+        centres, radii, first, last, cluster_start = [], [], [], [], np.zeros(count + 1, dtype=np.int64)
+        values, value_start = [], np.zeros(count, dtype=np.int64)
+        shape, origin, upper = np.full((count, 3), 2, dtype=np.int64), np.zeros((count, 3)), np.ones((count, 3))
+        spacing, box_lower, box_upper = np.ones(count), np.zeros((count, 3)), np.zeros((count, 3))
+        centred = np.zeros(count, dtype=bool)
+        used_points = used_clusters = used_values = 0
+        for s in range(count):
+            point_start[s] = used_points
+            cluster_start[s] = used_clusters
+            value_start[s] = used_values
+            if s not in probes:
+                continue
+            p = probes[s]
+            if len(p) >= _CLUSTERED_PROBES:
+                _, labels = np.unique(np.floor(p / _CLUSTER_CELL_M).astype(np.int64), axis=0, return_inverse=True)
+                labels = labels.reshape(-1)
+                order = np.argsort(labels, kind="stable")
+                p, labels = p[order], labels[order]
+                sizes = np.bincount(labels)
+                ends = np.cumsum(sizes)
+                mean = np.add.reduceat(p, ends - sizes, axis=0) / sizes[:, None]
+                reach = np.zeros(len(sizes))
+                np.maximum.at(reach, labels, np.linalg.norm(p - mean[labels], axis=1))
+                centres.append(mean)
+                radii.append(reach)
+                first.append(used_points + ends - sizes)
+                last.append(used_points + ends)
+                used_clusters += len(sizes)
+            points.append(p)
+            used_points += len(p)
+            field_ = stones[s].distance_field
+            values.append(field_.values.reshape(-1))
+            used_values += field_.values.size
+            shape[s], origin[s], upper[s], spacing[s] = field_.shape, field_.origin, field_.upper, field_.spacing_m
+            box_lower[s], box_upper[s] = boxes[s]
+            centred[s] = float(field_.sample(np.zeros((1, 3)))[0][0]) < -tolerance
+        point_start[count] = used_points
+        cluster_start[count] = used_clusters
 
+        def joined(parts, empty):
+            return np.ascontiguousarray(np.concatenate(parts)) if parts else empty
+
+        return cls(points=joined(points, np.zeros((0, 3))), point_start=point_start,
+                   cluster_centres=joined(centres, np.zeros((0, 3))), cluster_radii=joined(radii, np.zeros(0)),
+                   cluster_first=joined(first, np.zeros(0, dtype=np.int64)).astype(np.int64),
+                   cluster_last=joined(last, np.zeros(0, dtype=np.int64)).astype(np.int64), cluster_start=cluster_start,
+                   values=joined(values, np.zeros(0, dtype=np.float32)).astype(np.float32), value_start=value_start,
+                   shape=shape, origin=origin, upper=upper, spacing=spacing, box_lower=box_lower, box_upper=box_upper,
+                   centred=centred)
 
 _PARALLEL_PAIRS = 20_000
 """Pairs to test from which `candidate_conflicts` splits them over the executor's workers."""
@@ -316,113 +369,151 @@ def _probe_points(stone: Stone, config: SubsetConfig) -> np.ndarray:
     return np.concatenate([stone.low_vertices, samples])
 
 
-def _probes_inside(
-    stones: Sequence[Stone],
-    stone_index: np.ndarray,
-    T_world_stone: np.ndarray,
-    probes: dict[int, np.ndarray],
-    boxes: dict[int, np.ndarray],
-    a: np.ndarray,
-    b: np.ndarray,
-    config: SubsetConfig,
-    *,
-    clusters: dict[int, _ProbeClusters] | None = None,
-) -> np.ndarray:
-    """(M,) bool: some probe point of candidate a[k] lies deeper than the tolerance inside b[k].
+@numba.njit(cache=True)
+def _intersecting_kernel(first, second, stone_index, T, points, point_start, centres, radii, cluster_first, cluster_last,
+                         cluster_start, values, value_start, shape, origin, upper, spacing, box_lower, box_upper, centred,
+                         tolerance, stride, sqrt3, slack):
+    """`_intersecting` on `_ProbeTables`' arrays: for each pair (first[k], second[k]) of
+    candidates, whether a probe point of one lies deeper than ``tolerance`` inside the other.
 
-    Batched per (stone whose field is sampled, stone whose probes are moved), in chunks of about
-    _CHUNK_POINTS points: every pair of a batch moves the same probe set, with no padding (padding
-    every set to the longest, as this did before, cost 2.5x on the planner benchmark's 1,924
-    candidates: 33 s against 9 s, loaded). Only points inside b's bounding box (stone frame) are
-    looked up: the others are outside b.
+    Each direction (probes of a moved into b's stone frame, T_b_a = inv(T_world_b) T_world_a, and
+    looked up in b's field; then the other way round) is tried in three passes, and the first
+    hit ends the pair: a's centroid where it lies inside a (crowded candidates sit inside each
+    other), every ``stride``-th probe (most other overlapping pairs show it there), then all of
+    them. Only probes inside b's bounding box are looked up; the others are outside b.
 
-    With ``clusters`` for a's stone, a cluster of its probes (centre c, radius r) is looked up
-    only where its centre's distance d(c) < sqrt(3) r - tolerance: b's field interpolates exact
-    signed distances at its nodes (each axis' difference at most the spacing), so the gradient
-    of the trilinear interpolant (and of its extension outside the grid) is at most sqrt(3) and
-    no point of the cluster lies deeper than the tolerance otherwise. The same answers; on the
-    planner benchmark's 1,924 candidates (319,345 conflicts) the passes with every probe took
-    11 s instead of 29 s (loaded), the whole test 19 s instead of 39 s.
-    """
-    out = np.zeros(len(a), dtype=bool)
-    if len(a) == 0:
-        return out
-    # T_b_a = inv(T_world_b) T_world_a, for all pairs at once.
-    R_wb, t_wb = T_world_stone[b, :3, :3], T_world_stone[b, :3, 3]
-    R_wa, t_wa = T_world_stone[a, :3, :3], T_world_stone[a, :3, 3]
-    R_ba = np.einsum("kji,kjl->kil", R_wb, R_wa)
-    t_ba = np.einsum("kji,kj->ki", R_wb, t_wa - t_wb)
-    field_stone, probe_stone = stone_index[b], stone_index[a]
-    order = np.lexsort((probe_stone, field_stone))
-    key = field_stone[order] * (len(stones) + 1) + probe_stone[order]
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    for start, end in zip(starts, np.r_[starts[1:], len(order)]):
-        members = order[start:end]
-        s = int(field_stone[members[0]])
-        lower, upper = boxes[s]
-        field_ = stones[s].distance_field
-        points = probes[int(probe_stone[members[0]])]
-        grouped = (clusters or {}).get(int(probe_stone[members[0]]))
-        if grouped is not None:
-            out[members] = _clusters_inside(field_, lower, upper, points, grouped, R_ba[members], t_ba[members],
-                                            config.intersection_tolerance_m)
-            continue
-        step = max(1, _CHUNK_POINTS // len(points))
-        for first in range(0, len(members), step):
-            group = members[first:first + step]
-            points_b = np.matmul(points[None], R_ba[group].transpose(0, 2, 1)) + t_ba[group, None, :]  # (G, P, 3)
-            near = np.all((points_b > lower) & (points_b < upper), axis=2)  # (G, P)
-            if not near.any():
-                continue
-            distances, _ = field_.sample(points_b[near])
-            depth = np.zeros(near.shape)
-            depth[near] = distances
-            out[group] = depth.min(axis=1) < -config.intersection_tolerance_m
+    The last pass tests a stone's probe clusters (centre c, radius r) by a certificate: b's field
+    interpolates exact signed distances at its nodes (each axis' difference at most the spacing),
+    so the trilinear interpolant (and its extension outside the grid) changes by at most sqrt(3)
+    per metre, and no member lies deeper than the tolerance unless d(c) < sqrt(3) r - tolerance
+    (+ ``slack`` for the float32 field); only the clusters left are tested point by point. The
+    same answers as testing every probe.
+
+    On the planner benchmark's 2,155 survivors (432,512 conflicts), the same conflicts as the
+    numpy passes it replaced: 2.7 s instead of 5.3 s in one process, 1.6 s instead of 4.1 s on
+    2 workers (both with another job running)."""
+    out = np.zeros(len(first), dtype=np.bool_)
+    R = np.empty((2, 3, 3))
+    t = np.empty((2, 3))
+    for k in range(len(first)):
+        pair = (first[k], second[k])
+        for direction in range(2):
+            a, b = pair[direction], pair[1 - direction]
+            for i in range(3):  # R_ba = R_wb^T R_wa, t_ba = R_wb^T (t_wa - t_wb)
+                t[direction, i] = 0.0
+                for j in range(3):
+                    R[direction, i, j] = 0.0
+                    for m in range(3):
+                        R[direction, i, j] += T[b, m, i] * T[a, m, j]
+                    t[direction, i] += T[b, j, i] * (T[a, j, 3] - T[b, j, 3])
+        hit = False
+        for stage in range(3):
+            for direction in range(2):
+                sa = stone_index[pair[direction]]
+                sb = stone_index[pair[1 - direction]]
+                Rd, td = R[direction], t[direction]
+                if stage == 0:
+                    if centred[sa]:
+                        hit = _probe_inside(td[0], td[1], td[2], sb, values, value_start, shape, origin, upper, spacing,
+                                            box_lower, box_upper, tolerance)
+                elif stage == 1:
+                    for p in range(point_start[sa], point_start[sa + 1], stride):
+                        x, y, z = _moved(Rd, td, points[p])
+                        if _probe_inside(x, y, z, sb, values, value_start, shape, origin, upper, spacing, box_lower,
+                                         box_upper, tolerance):
+                            hit = True
+                            break
+                elif cluster_start[sa] == cluster_start[sa + 1]:
+                    for p in range(point_start[sa], point_start[sa + 1]):
+                        x, y, z = _moved(Rd, td, points[p])
+                        if _probe_inside(x, y, z, sb, values, value_start, shape, origin, upper, spacing, box_lower,
+                                         box_upper, tolerance):
+                            hit = True
+                            break
+                else:
+                    for c in range(cluster_start[sa], cluster_start[sa + 1]):
+                        x, y, z = _moved(Rd, td, centres[c])
+                        r = radii[c]
+                        if (x + r <= box_lower[sb, 0] or x - r >= box_upper[sb, 0] or y + r <= box_lower[sb, 1]
+                                or y - r >= box_upper[sb, 1] or z + r <= box_lower[sb, 2] or z - r >= box_upper[sb, 2]):
+                            continue  # the cluster's ball misses b's box
+                        if (_field_value(x, y, z, sb, values, value_start, shape, origin, upper, spacing) - sqrt3 * r
+                                >= -tolerance + slack):
+                            continue  # the certificate: no member lies deeper than the tolerance
+                        for p in range(cluster_first[c], cluster_last[c]):
+                            x, y, z = _moved(Rd, td, points[p])
+                            if _probe_inside(x, y, z, sb, values, value_start, shape, origin, upper, spacing,
+                                             box_lower, box_upper, tolerance):
+                                hit = True
+                                break
+                        if hit:
+                            break
+                if hit:
+                    break
+            if hit:
+                break
+        out[k] = hit
     return out
 
 
-def _clusters_inside(field_, lower: np.ndarray, upper: np.ndarray, points: np.ndarray, clusters: _ProbeClusters,
-                     R: np.ndarray, t: np.ndarray, tolerance: float) -> np.ndarray:
-    """(G,) bool: some of ``points`` (stone frame of a), moved by each (R, t) into b's frame, lies
-    deeper than ``tolerance`` in b's field; only the clusters the certificate leaves are looked up
-    (`_probes_inside`)."""
-    out = np.zeros(len(R), dtype=bool)
-    step = max(1, _CHUNK_POINTS // len(points))
-    for first in range(0, len(R), step):
-        rows = np.arange(first, min(first + step, len(R)))
-        centres = np.matmul(clusters.centres[None], R[rows].transpose(0, 2, 1)) + t[rows, None, :]  # (G, C, 3)
-        reach = clusters.radii[None, :, None]
-        live = np.all((centres + reach > lower) & (centres - reach < upper), axis=2)  # the cluster's ball meets b's box
-        if not live.any():
-            continue
-        distances, _ = field_.sample(centres[live])
-        live[live] = distances - _SQRT3 * clusters.radii[np.nonzero(live)[1]] < -tolerance + _CERTIFICATE_SLACK_M
-        pair, point = np.nonzero(live[:, clusters.labels])  # the probes of the clusters left
-        if len(pair) == 0:
-            continue
-        moved = np.einsum("nij,nj->ni", R[rows[pair]], points[point]) + t[rows[pair]]
-        inside = np.all((moved > lower) & (moved < upper), axis=1)
-        if not inside.any():
-            continue
-        distances, _ = field_.sample(moved[inside])
-        out[rows[np.unique(pair[inside][distances < -tolerance])]] = True
-    return out
+@numba.njit(cache=True, inline="always")
+def _moved(R, t, p):
+    return (R[0, 0] * p[0] + R[0, 1] * p[1] + R[0, 2] * p[2] + t[0],
+            R[1, 0] * p[0] + R[1, 1] * p[1] + R[1, 2] * p[2] + t[1],
+            R[2, 0] * p[0] + R[2, 1] * p[1] + R[2, 2] * p[2] + t[2])
+
+
+@numba.njit(cache=True, inline="always")
+def _probe_inside(x, y, z, s, values, value_start, shape, origin, upper, spacing, box_lower, box_upper, tolerance):
+    """The point (stone frame of s) lies inside s's bounding box and deeper than the tolerance in its field."""
+    if not (box_lower[s, 0] < x < box_upper[s, 0] and box_lower[s, 1] < y < box_upper[s, 1]
+            and box_lower[s, 2] < z < box_upper[s, 2]):
+        return False
+    return _field_value(x, y, z, s, values, value_start, shape, origin, upper, spacing) < -tolerance
+
+
+@numba.njit(cache=True)
+def _field_value(x, y, z, s, values, value_start, shape, origin, upper, spacing):
+    """`DistanceField.sample`'s value of stone s's field at one point: the same operations in
+    the same precision (`drystone.geometry.distance_field.trilinear`), the value only; equal to
+    the last digit but for rounding (1 unit in the last place at a few points)."""
+    nx, ny, nz = shape[s, 0], shape[s, 1], shape[s, 2]
+    cx = min(max(x, origin[s, 0]), upper[s, 0])
+    cy = min(max(y, origin[s, 1]), upper[s, 1])
+    cz = min(max(z, origin[s, 2]), upper[s, 2])
+    ox, oy, oz = x - cx, y - cy, z - cz
+    outside = np.sqrt(ox * ox + oy * oy + oz * oz)
+    h = spacing[s]
+    ux, uy, uz = (cx - origin[s, 0]) / h, (cy - origin[s, 1]) / h, (cz - origin[s, 2]) / h
+    i, j, m = min(int(np.floor(ux)), nx - 2), min(int(np.floor(uy)), ny - 2), min(int(np.floor(uz)), nz - 2)
+    tx, ty, tz = ux - i, uy - j, uz - m
+    sx, sy = ny * nz, nz
+    base = value_start[s] + (i * ny + j) * nz + m
+    c000, c100, c010, c110 = values[base], values[base + sx], values[base + sy], values[base + sx + sy]
+    c001, c101, c011, c111 = values[base + 1], values[base + sx + 1], values[base + sy + 1], values[base + sx + sy + 1]
+    x00, x10, x01, x11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011  # float32, as trilinear
+    c00 = np.float64(c000) + tx * np.float64(x00)
+    c10 = np.float64(c010) + tx * np.float64(x10)
+    c01 = np.float64(c001) + tx * np.float64(x01)
+    c11 = np.float64(c011) + tx * np.float64(x11)
+    c0 = ty * (c10 - c00) + c00
+    c1 = ty * (c11 - c01) + c01
+    return (tz * (c1 - c0) + c0) + outside
 
 
 _SQRT3 = float(np.sqrt(3.0))
 _CERTIFICATE_SLACK_M = 1e-6
-"""Kept in `_clusters_inside`'s certificate for rounding (float32 fields)."""
+"""Kept in `_intersecting_kernel`'s certificate for rounding (float32 fields)."""
 _CLUSTER_CELL_M = 0.15
-"""Probe clusters' grid cell (`_ProbeClusters`): on the planner benchmark's candidates (loaded)
-0.12 m and 0.15 m were fastest, 0.1 m and 0.2-0.3 m slower."""
+"""Probe clusters' grid cell (`_ProbeTables`): on the planner benchmark's candidates (loaded)
+0.12 m and 0.15 m were fastest, 0.1 m and 0.2-0.3 m slower (measured with numpy, before the
+kernel was compiled)."""
 _CLUSTERED_PROBES = 200
-"""Probe sets of at least this many points are tested by clusters (the coarse pass's every 16th
-probe is faster without: 200 against 32 points, 18.7 s against 26.5 s, loaded)."""
+"""Probe sets of at least this many points are tested by clusters in the last pass."""
 _COARSE_PROBE_STRIDE = 16
-"""The coarse first pass of `candidate_conflicts` tests every this-many-th probe point (1,650
-crowded seeds, 228k conflicts: 52 s with all probes at once, 31 s with a stride of 4, 17 s with 16)."""
-_CHUNK_POINTS = 1_000_000
-"""Probe points transformed at once in `_probes_inside` (24 MB of float64 coordinates)."""
+"""The second pass of `_intersecting_kernel` tests every this-many-th probe point (with numpy,
+1,650 crowded seeds, 228k conflicts: 52 s with all probes at once, 31 s with a stride of 4, 17 s
+with 16)."""
 
 
 # --- fitness -------------------------------------------------------------------------------------
