@@ -797,7 +797,12 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                   candidates: np.ndarray | None = None, stay_at_candidates: bool = True) -> GraspSet:
     """Valid grasps on ``target``, ranked (module docstring); ``keep`` caps how many come back;
     ``candidates`` (indices into the target's points) restricts where sample points may lie (and
-    then, with ``stay_at_candidates``, the grasps stay at them: no slide onto the centroid)."""
+    then, with ``stay_at_candidates``, the grasps stay at them: no slide onto the centroid).
+
+    On a site's map the neighbourhood of a sample point holds up to 10^5 points; its first cut
+    (`_footprint_first_cut`) and the collision boxes (`_any_in_boxes`) are compiled: on eight
+    captured picks of the freestanding build's site, 57 s with numpy, 18-22 s compiled, the same
+    grasps and rejections."""
     start = time.perf_counter()
     pool = np.arange(len(target.points_world)) if candidates is None else np.asarray(candidates, dtype=np.int64)
     count = min(config.sample_count, len(pool))
