@@ -518,8 +518,8 @@ def _evaluate(T: np.ndarray, opening_m: float, object_ee: np.ndarray, object_ind
     centres, half = gripper_boxes(g, opening_m)
     # Obstacles: none within the margin of a box, none in the volume the jaws sweep when closing.
     if len(obstacles_ee):
-        swept = np.array([[0.0, 0.0, 0.0]]), np.array([[0.5 * g.jaw_width_m, 0.5 * opening_m, 0.5 * g.jaw_height_m]])
-        if _any_in_boxes(obstacles_ee, np.vstack([centres, swept[0]]), np.vstack([half + margin, swept[1]])):
+        swept_half = np.array([[0.5 * g.jaw_width_m, 0.5 * opening_m, 0.5 * g.jaw_height_m]])  # about the EE origin
+        if _any_in_boxes(obstacles_ee, np.vstack([centres, np.zeros((1, 3))]), np.vstack([half + margin, swept_half])):
             return GraspCheck(ok=False, reason="collision", grasp=None)
     # The object itself may touch the gripper only through the jaws' closing (never the boxes).
     if _any_in_boxes(object_ee, centres, half):
