@@ -94,6 +94,31 @@ def test_bad_sequence_options_are_refused(setting):
                            setting["world"], setting["parts"], passes=3)
 
 
+def test_convex_parts_made_on_workers_are_those_made_one_by_one(tmp_path):
+    """`ConvexPartsCache.ensure` decomposes the missing stones on the executor's workers: the same
+    parts as the cache made stone by stone, kept on disk, each stone once."""
+    from drystone.planning.executor import LocalExecutor
+
+    def l_shape(name, long):  # an L-shaped prism, 0.3 m thick: not convex
+        outline = np.array([[0, 0], [long, 0], [long, 0.3], [0.3, 0.3], [0.3, 0.7], [0, 0.7]])  # counter-clockwise
+        vertices = np.vstack([np.column_stack([outline, np.zeros(6)]), np.column_stack([outline, np.full(6, 0.3)])])
+        cap = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 5], [3, 4, 5]])
+        sides = [[i, (i + 1) % 6, 6 + (i + 1) % 6] for i in range(6)] + [[i, 6 + (i + 1) % 6, 6 + i] for i in range(6)]
+        faces = np.vstack([cap[:, ::-1], cap + 6, sides])
+        return stone_from_mesh(vertices, faces, stone_id=name).stone
+
+    stones = [l_shape("l1", 0.9), l_shape("l2", 1.2), l_shape("l1", 0.9)]
+    one_by_one = [ConvexPartsCache()(s) for s in stones[:2]]
+    assert all(len(p) > 1 for p in one_by_one)  # not convex: coacd ran
+    cache = ConvexPartsCache(tmp_path)
+    cache.ensure(stones, LocalExecutor(2))
+    assert len(list(tmp_path.glob("l*.npz"))) == 2
+    for stone, expected in zip(stones[:2], one_by_one):
+        got = ConvexPartsCache(tmp_path)(stone)  # read back from disk
+        assert len(got) == len(expected) and all(np.array_equal(a, b) for a, b in zip(got, expected))
+        assert cache(stone) is cache(stone)
+
+
 def test_convex_parts_are_kept_on_disk_per_stone_and_mesh(setting, tmp_path):
     box = setting["stones"][0]
     first = ConvexPartsCache(tmp_path)(box)

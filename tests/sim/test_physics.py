@@ -275,19 +275,18 @@ def test_l_shape_decomposes_into_parts_covering_its_volume():
     assert len(body.convex_parts) == len(parts)
 
 
-def _abort(vertices, faces, settings):
-    import os
+def _aborting_child(mesh_path, out_path, settings):
+    """The child's code, made to abort as coacd's C++ assertions do."""
+    return "import os; os.abort()"
 
-    os.abort()
 
-
-def _abort_unless_preprocessed(vertices, faces, settings):
+def _aborting_unless_preprocessed(mesh_path, out_path, settings):
     from drystone.sim import convex
 
     if settings.get("preprocess_mode") != "on":
-        _abort(vertices, faces, settings)
+        return _aborting_child(mesh_path, out_path, settings)
     settings = {k: v for k, v in settings.items() if k != "preprocess_mode"}  # the second try, without its cost
-    return convex.__dict__["_run_coacd_unpatched"](vertices, faces, settings)
+    return convex.__dict__["_child_code_unpatched"](mesh_path, out_path, settings)
 
 
 def test_a_decomposition_that_aborts_its_process_is_retried_then_falls_back_to_the_hull(monkeypatch):
@@ -298,11 +297,11 @@ def test_a_decomposition_that_aborts_its_process_is_retried_then_falls_back_to_t
     from drystone.sim import convex
 
     vertices, faces = l_prism()
-    monkeypatch.setattr(convex, "_run_coacd_unpatched", convex._run_coacd, raising=False)
-    monkeypatch.setattr(convex, "_run_coacd", _abort_unless_preprocessed)
+    monkeypatch.setattr(convex, "_child_code_unpatched", convex._child_code, raising=False)
+    monkeypatch.setattr(convex, "_child_code", _aborting_unless_preprocessed)
     assert len(convex_parts(vertices, faces, seed=0)) >= 2  # decomposed on the second try
 
-    monkeypatch.setattr(convex, "_run_coacd", _abort)
+    monkeypatch.setattr(convex, "_child_code", _aborting_child)
     with pytest.warns(RuntimeWarning, match="coacd aborted"):
         parts = convex_parts(vertices, faces, seed=0)
     assert len(parts) == 1 and ConvexHull(parts[0]).volume == pytest.approx(ConvexHull(vertices).volume)

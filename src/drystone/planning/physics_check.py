@@ -73,6 +73,31 @@ class ConvexPartsCache:
         self._parts[key] = parts
         return parts
 
+    def ensure(self, stones: Sequence[Stone], executor: Executor | None = None) -> None:
+        """Decompose the stones not yet cached, spread over ``executor``'s workers (each
+        decomposition runs coacd in a child process of its own; a boulder of the freestanding
+        benchmark takes about 40 s): the same parts as calling the cache stone by stone."""
+        missing: dict[str, Stone] = {}
+        for stone in stones:
+            key = f"{stone.id}-{_mesh_hash(stone)}"
+            path = None if self.directory is None else self.directory / f"{key}.npz"
+            if key not in self._parts and key not in missing and (path is None or not path.exists()):
+                missing[key] = stone
+        if len(missing) < 2 or executor is None or getattr(executor, "workers", 1) < 2:
+            return  # decomposed one by one when first asked for
+        jobs = [(s.low_vertices, s.low_faces) for s in missing.values()]
+        for (key, stone), parts in zip(missing.items(), executor.map_shared(_convex_parts_job, jobs, {})):
+            if self.directory is not None:
+                buffer = io.BytesIO()
+                np.savez(buffer, **{f"part_{i}": part for i, part in enumerate(parts)})
+                atomic_write_bytes(self.directory / f"{key}.npz", buffer.getvalue())
+            self._parts[key] = parts
+
+
+def _convex_parts_job(job: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, ...]:
+    vertices, faces = job
+    return convex_parts(vertices, faces)
+
 
 def _mesh_hash(stone: Stone) -> str:
     digest = hashlib.blake2b(digest_size=8)
@@ -116,9 +141,10 @@ def check_candidates(
         raise InputError(f"stone_index must be (N,) and T_world_stone (N, 4, 4), got {stone_index.shape} and {T_world_stone.shape}")
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
+    executor = executor if executor is not None else LocalExecutor(workers)
+    parts.ensure([stones[int(i)] for i in np.unique(stone_index)], executor)
     bodies = {int(i): RigidBody.from_stone(stones[int(i)], np.eye(4), convex_parts=parts(stones[int(i)]))
               for i in np.unique(stone_index)}
-    executor = executor if executor is not None else LocalExecutor(workers)
     if prepare:
         world.prepare(list(bodies.values()))
     count = len(stone_index)

@@ -106,19 +106,56 @@ def convex_parts(
 
 
 def _coacd_isolated(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> list | None:
-    """coacd's pieces, run in a child process (forked, so nothing is imported again), or None if
-    that process died. A failed assertion in coacd's C++ aborts the process it runs in: on one
-    stone of the freestanding benchmark (812 vertices, three faces of zero area) its
-    triangle-intersection test asserted on every seed and killed the build; with
-    ``preprocess_mode="on"`` it decomposed the same mesh into 5 parts."""
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    """coacd's pieces, run in a child process, or None if that process died.
 
-    with ProcessPoolExecutor(max_workers=1) as pool:
-        try:
-            return pool.submit(_run_coacd, vertices, faces, settings).result()
-        except BrokenProcessPool:
+    A failed assertion in coacd's C++ aborts the process it runs in: on one stone of the
+    freestanding benchmark (812 vertices, three faces of zero area) its triangle-intersection
+    test asserted on every seed and killed the build; with ``preprocess_mode="on"`` it decomposed
+    the same mesh into 5 parts.
+
+    The child is a fresh interpreter (``python -c``, about 0.3 s to start; the mesh and the parts
+    pass through files), not a fork: coacd runs on OpenMP (libgomp), which is not fork-safe. A
+    forked child of a process that had used OpenMP threads (the construction loop, after the
+    perception's torch network had run) waited forever in coacd's first parallel region: the
+    freestanding build hung there, idle, for 14 minutes before it was stopped. multiprocessing's
+    "spawn" would run the caller's main script again in the child (and fails for a script read
+    from stdin)."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory(prefix="drystone-coacd-") as folder:
+        mesh, out = Path(folder) / "mesh.npz", Path(folder) / "parts.npz"
+        np.savez(mesh, vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces, dtype=np.int64))
+        done = subprocess.run([sys.executable, "-c", _child_code(str(mesh), str(out), settings)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if done.returncode != 0 or not out.exists():
             return None
+        with np.load(out) as archive:
+            count = len(archive.files) // 2
+            return [(archive[f"v{i}"], archive[f"f{i}"]) for i in range(count)]
+
+
+def _child_code(mesh_path: str, out_path: str, settings: dict) -> str:
+    """The Python code `_coacd_isolated`'s child runs."""
+    import json
+
+    return (f"from drystone.sim.convex import _coacd_files; _coacd_files({mesh_path!r}, {out_path!r}, "
+            f"{json.dumps(settings)!r})")
+
+
+def _coacd_files(mesh_path: str, out_path: str, settings_json: str) -> None:
+    """The child of `_coacd_isolated`: the mesh from ``mesh_path``, coacd's pieces to ``out_path``."""
+    import json
+
+    with np.load(mesh_path) as archive:
+        vertices, faces = archive["vertices"], archive["faces"]
+    pieces = _run_coacd(vertices, faces, json.loads(settings_json))
+    arrays = {}
+    for i, (v, f) in enumerate(pieces):
+        arrays[f"v{i}"], arrays[f"f{i}"] = v, np.asarray(f)
+    np.savez(out_path, **arrays)
 
 
 def _run_coacd(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> list:
