@@ -75,8 +75,8 @@ class ConvexPartsCache:
 
     def ensure(self, stones: Sequence[Stone], executor: Executor | None = None) -> None:
         """Decompose the stones not yet cached, spread over ``executor``'s workers (each
-        decomposition runs coacd in a child process of its own; a boulder of the freestanding
-        benchmark takes about 40 s): the same parts as calling the cache stone by stone."""
+        decomposition runs coacd in a child process of its own): the same parts as calling the
+        cache stone by stone."""
         missing: dict[str, Stone] = {}
         for stone in stones:
             key = f"{stone.id}-{_mesh_hash(stone)}"
