@@ -66,12 +66,15 @@ class ConvexPartsCache:
                 parts = tuple(archive[f"part_{i}"] for i in range(len(archive.files)))
         else:
             parts = convex_parts(stone.low_vertices, stone.low_faces)
-            if path is not None:
-                buffer = io.BytesIO()
-                np.savez(buffer, **{f"part_{i}": part for i, part in enumerate(parts)})
-                atomic_write_bytes(path, buffer.getvalue())
+            self._store(key, parts)
         self._parts[key] = parts
         return parts
+
+    def _store(self, key: str, parts: tuple[np.ndarray, ...]) -> None:
+        if self.directory is not None:
+            buffer = io.BytesIO()
+            np.savez(buffer, **{f"part_{i}": part for i, part in enumerate(parts)})
+            atomic_write_bytes(self.directory / f"{key}.npz", buffer.getvalue())
 
     def ensure(self, stones: Sequence[Stone], executor: Executor | None = None) -> None:
         """Decompose the stones not yet cached, spread over ``executor``'s workers (each
@@ -86,11 +89,8 @@ class ConvexPartsCache:
         if len(missing) < 2 or executor is None or getattr(executor, "workers", 1) < 2:
             return  # decomposed one by one when first asked for
         jobs = [(s.low_vertices, s.low_faces) for s in missing.values()]
-        for (key, stone), parts in zip(missing.items(), executor.map_shared(_convex_parts_job, jobs, {})):
-            if self.directory is not None:
-                buffer = io.BytesIO()
-                np.savez(buffer, **{f"part_{i}": part for i, part in enumerate(parts)})
-                atomic_write_bytes(self.directory / f"{key}.npz", buffer.getvalue())
+        for key, parts in zip(missing, executor.map_shared(_convex_parts_job, jobs, {})):
+            self._store(key, parts)
             self._parts[key] = parts
 
 

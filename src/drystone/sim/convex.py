@@ -113,13 +113,14 @@ def _coacd_isolated(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> 
     test asserted on every seed and killed the build; with ``preprocess_mode="on"`` it decomposed
     the same mesh into 5 parts.
 
-    The child is a fresh interpreter (``python -c``, about 0.3 s to start; the mesh and the parts
+    The child is a fresh interpreter (``python -c``, about 0.5 s to start and import; the mesh and the parts
     pass through files), not a fork: coacd runs on OpenMP (libgomp), which is not fork-safe. A
     forked child of a process that had used OpenMP threads (the construction loop, after the
     perception's torch network had run) waited forever in coacd's first parallel region: the
     freestanding build hung there, idle, for 14 minutes before it was stopped. multiprocessing's
     "spawn" would run the caller's main script again in the child (and fails for a script read
     from stdin)."""
+    import os
     import subprocess
     import sys
     import tempfile
@@ -128,8 +129,11 @@ def _coacd_isolated(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> 
     with tempfile.TemporaryDirectory(prefix="drystone-coacd-") as folder:
         mesh, out = Path(folder) / "mesh.npz", Path(folder) / "parts.npz"
         np.savez(mesh, vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces, dtype=np.int64))
+        # the child imports this drystone, also when it is found through sys.path only
+        package_root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([package_root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         done = subprocess.run([sys.executable, "-c", _child_code(str(mesh), str(out), settings)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
         if done.returncode != 0 or not out.exists():
             return None
         with np.load(out) as archive:
