@@ -52,7 +52,7 @@ def main() -> None:
     start = time.perf_counter()
 
     def progress(what: str, figures: dict) -> None:
-        if what in ("placed", "planned", "finished") or (what == "inventory" and "picking" in figures):
+        if what in ("placed", "planned", "wall settled", "finished") or (what == "inventory" and "picking" in figures):
             shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in figures.items()}
             print(f"[{time.perf_counter() - start:7.0f} s] {what}: {shown}", flush=True)
 

@@ -131,6 +131,10 @@ def _build_progress(console):
                           f"({figures['inventory']} in the inventory)")
         elif what == "inventory" and "not_picked" in figures:
             console.print(f"[{elapsed:6.0f} s] site stone {figures['not_picked']} left on the site: {figures['reason']}")
+        elif what == "wall settled":
+            console.print(f"[{elapsed:6.0f} s] the whole wall settled ({figures['stones']} stones, most moved "
+                          f"{100 * figures['max_translation_m']:.1f} cm): {figures['fell']} fell and were taken out, "
+                          f"{figures['disturbed']} refined again")
         elif what == "taken out":
             console.print(f"[{elapsed:6.0f} s] took out {figures['stone']} (step {figures['step']}) to widen the socket "
                           f"beside it, set aside: {figures['placed']} stones in the wall")

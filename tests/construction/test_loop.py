@@ -182,3 +182,40 @@ def test_where_a_released_stone_fell_the_planner_confirms_its_next_placements(tm
         with pytest.raises(RuntimeError, match="planned"):
             loop.plan(loop.inventory())
         assert seen[0].robustness.confirm_at == ((2.2, 0.0, 1.5),)
+
+
+def test_the_whole_wall_settles_after_an_iteration_under_the_supervisor(tmp_path, make_stone):
+    """After an iteration's placements every wall stone is free: a block left 0.5 m in the air (what
+    held it up was taken out) falls 0.5 m and is taken out; one 8 cm above the big block drops onto
+    it and is mapped and refined again; the big block on the ground stays where it is. Run once per
+    step: a second call does nothing."""
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+
+    def at(x, z):
+        T = np.eye(4)
+        T[:3, 3] = (x, 0.0, z)
+        return T
+
+    big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
+    dropping = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
+    hovering = make_stone("b1-002", extents_m=(0.3, 0.25, 0.2))
+    config = BuildConfig(**TINY)
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [(big, at(1.0, 0.1)), (dropping, at(0.8, 0.38)), (hovering, at(2.4, 0.6))], config)
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        assert loop.settle_wall()
+        records = {r.stone_id: r for r in database.placements(build_id)}
+        assert records["b1-002"].status == "removed"
+        assert records["b1-002"].T_settled[2, 3] < 0.15  # it lies on the ground now
+        assert {row["id"]: row["status"] for row in database.list()}["b1-002"] == "in_inventory"
+        np.testing.assert_allclose(records["b1-000"].T_settled[:3, 3], (1.0, 0.0, 0.1), atol=0.01)
+        assert records["b1-001"].status == "refined"
+        assert records["b1-001"].T_settled[2, 3] == pytest.approx(0.3, abs=0.01)  # on the big block's top
+        assert abs(records["b1-001"].T_refined[2, 3] - records["b1-001"].T_settled[2, 3]) < 0.03
+        settled = [e for e in database.events(build_id) if e.kind == "wall settled"]
+        assert len(settled) == 1 and settled[0].detail["fell"] == ["b1-002"] and settled[0].detail["disturbed"] == ["b1-001"]
+        assert [e.stone_id for e in database.events(build_id) if e.kind == "fell"] == ["b1-002"]
+        assert not loop.settle_wall()
+        # a new loop (a resumed run) knows it ran at this step
+        assert not _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None).settle_wall()

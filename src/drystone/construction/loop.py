@@ -14,7 +14,9 @@ two differ, and the refinement brings the twin back close to the truth. A superv
 paper's: "6 and about 25 such events") watches the truth: a released stone that moves more than
 ``fell_distance_m`` or turns more than ``settled_badly_deg`` while settling is taken out again,
 as is a stone already in the wall that is knocked that far; stones knocked less far but more than
-``disturbed_m`` are mapped and refined again. Where a placement fell, the planner's later
+``disturbed_m`` are mapped and refined again. Each placement settles the stones near it (the rest
+held); after an iteration's placements the whole wall settles with every stone free
+(`_Loop.settle_wall`) under the same supervisor. Where a placement fell, the planner's later
 placements nearby must pass more releases (`_Loop.fall_spots`; not in the paper: one spot at the
 wall's end took six fallen stones in a row). When the planner finds nothing even with a full
 inventory, the supervisor takes out a stone beside the part of the top still short of the design
@@ -91,7 +93,8 @@ FINDINGS = ("perception", "truth")
 """How site stones are found (BuildConfig.finding)."""
 
 Progress = Callable[[str, dict[str, Any]], None]
-"""progress(what, figures): what in ("inventory", "reached", "planning", "planned", "placed", "finished")."""
+"""progress(what, figures): what in ("inventory", "reached", "planning", "planned", "placed", "wall settled",
+"taken out", "finished")."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -178,6 +181,9 @@ class BuildConfig:
     settle_reach_m: float = 0.5
     """Wall stones within this gap of the new stone's bounding sphere move with it while it settles; the
     rest of the wall is held still (it was at rest before, and soft contacts would make it creep)."""
+    settle_whole_wall: bool = True
+    """After each planner iteration's placements, settle the whole wall with every stone free
+    (`_Loop.settle_wall`): stones that fall are taken out, disturbed ones refined."""
 
     def __post_init__(self) -> None:
         if self.site_stones < 1 or not 1 <= self.inventory_min <= self.inventory_max:
@@ -357,6 +363,7 @@ class _Loop:
         while True:
             for record in [r for _, r in sorted(self.records.items()) if r.status == "planned"]:
                 self.execute(record)
+            self.settle_wall()
             if iterations_this_run >= self.config.max_iterations:
                 return self.outcome("running", f"max_iterations ({self.config.max_iterations}) reached in this run")
             inventory = self.inventory()
@@ -641,6 +648,106 @@ class _Loop:
                     reason=result.reason[:200])
         return result
 
+    def knocked(self, wall_records: list[PlacementRecord], truth: dict[int, np.ndarray], *, step: int,
+                events: list[EventRecord], cause: dict) -> tuple[dict[int, PlacementRecord], list[int], list[int]]:
+        """The wall stones at their new true poses ``truth`` (by step); a "fell" event for each
+        that moved past fell_distance_m. Returns the updated records, the fallen steps and the
+        disturbed ones (moved past disturbed_m, to be mapped and refined again)."""
+        changed: dict[int, PlacementRecord] = {}
+        fallen, disturbed = [], []
+        for r in wall_records:
+            moved = float(np.linalg.norm(truth[r.step][:3, 3] - r.T_settled[:3, 3]))
+            if moved > self.config.fell_distance_m:
+                events.append(EventRecord(step=step, kind="fell", stone_id=r.stone_id, detail={"moved_m": moved, **cause}))
+                fallen.append(r.step)
+            elif moved > self.config.disturbed_m:
+                disturbed.append(r.step)
+            changed[r.step] = dataclasses.replace(r, T_settled=truth[r.step])
+        return changed, fallen, disturbed
+
+    def take_out(self, removed_steps: list[int], changed: dict[int, PlacementRecord], *, step: int,
+                 events: list[EventRecord], statuses: list[tuple[str, str, str]]) -> None:
+        """The supervisor takes the stones of ``removed_steps`` out of the wall: back to the
+        inventory, or retired after max_attempts_per_stone. The stone released at ``step`` itself
+        keeps its status (it never left the inventory) unless retired."""
+        attempts = self.state["attempts"]
+        for removed in removed_steps:
+            gone = changed[removed]
+            attempts[gone.stone_id] = int(attempts.get(gone.stone_id, 0)) + 1
+            retire = attempts[gone.stone_id] >= self.config.max_attempts_per_stone
+            changed[removed] = dataclasses.replace(gone, status="removed", note="taken out by the supervisor")
+            events.append(EventRecord(step=step, kind="removed", stone_id=gone.stone_id,
+                                      detail={"retired": retire, "attempts": attempts[gone.stone_id]}))
+            if removed != step or retire:
+                statuses.append((gone.stone_id, "removed" if retire else "in_inventory",
+                                 f"taken out of build {self.build_id} at step {step}"))
+
+    def refine(self, changed: dict[int, PlacementRecord], steps: list[int], *, rng: np.random.Generator,
+               released_step: int | None = None) -> dict[str, dict]:
+        """Map each stone of ``steps`` still in the wall with the simulated LiDAR (the truth of
+        ``changed``) and refine its twin pose by ICP against that scan, the others at their twin
+        poses; ICP starts from the executed pose for the stone released at ``released_step`` and
+        from the believed pose for the others. Updates ``changed``; returns the details by stone."""
+        in_wall_after = {step: r for step, r in changed.items() if r.status in ("placed", "refined")}
+        truth_meshes = [self.ground_mesh] + [(transform_points(r.T_settled, self.stones[r.stone_id].vertices),
+                                              self.stones[r.stone_id].faces) for r in in_wall_after.values()]
+        detail = {}
+        for step in [s for s in steps if s in in_wall_after]:
+            target = in_wall_after[step]
+            target_stone = self.stones[target.stone_id]
+            centre = target.T_settled[:3, 3]
+            across = self.wall.centre_vertex_normals()[np.argmin(np.linalg.norm(self.wall.centre_vertices - centre, axis=1))]
+            sensors = sensor_positions(centre, across=across, config=self.lidar)
+            radius = float(np.linalg.norm(target_stone.low_vertices, axis=1).max())
+            scan = scan_region(truth_meshes, sensors, centre, radius + 0.3, rng=rng, config=self.lidar)
+            known = [PlacedStone(stone=self.stones[r.stone_id], T_world_stone=r.T_believed)
+                     for s, r in in_wall_after.items() if s != step]
+            approximate = target.T_executed if step == released_step else target.T_believed
+            refined = refine_pose(target_stone, approximate, scan.points, ground=self.ground, known=known, rng=rng,
+                                  config=self.refinement)
+            error = pose_error(refined.T_world_stone, target.T_settled)
+            updated = dataclasses.replace(target, T_refined=refined.T_world_stone, status="refined")
+            changed[step] = updated
+            in_wall_after[step] = updated
+            detail[target.stone_id] = {"ok": refined.ok, "reason": refined.reason, "points": refined.points_used,
+                                       "rmse_m": refined.rmse_m, "error": [error[0], error[1]]}
+        return detail
+
+    def settle_wall(self) -> bool:
+        """Let the whole wall settle with every stone free, once after each planner iteration's
+        placements (the issue's "settle the whole wall"): each placement settles only the stones
+        near it and holds the rest (cheaper, and soft contacts make a held wall creep less), so
+        this is where a load that reached farther shows. Stones moved past fell_distance_m are
+        taken out, those past disturbed_m mapped and refined again; all keep their new truth.
+        Returns whether it ran (not when off, with an empty wall, or already run at this step)."""
+        wall_records = self.in_wall()
+        if (not self.config.settle_whole_wall or not wall_records
+                or int(self.state.get("wall_settled_step", 0)) >= self.step):
+            return False
+        step = self.step
+        bodies = [self.body(self.stones[r.stone_id], r.T_settled) for r in wall_records]
+        with PhysicsWorld(*self.ground_mesh, config=PhysicsConfig(max_time_s=self.config.settle_time_s)) as world:
+            settled = world.settle(bodies)
+        truth = {r.step: T for r, T in zip(wall_records, settled.T_world_body_final)}
+        events: list[EventRecord] = []
+        statuses: list[tuple[str, str, str]] = []
+        changed, fallen, disturbed = self.knocked(wall_records, truth, step=step, events=events,
+                                                  cause={"knocked_by": None, "while": "the whole wall settled"})
+        self.take_out(fallen, changed, step=step, events=events, statuses=statuses)
+        refinement = self.refine(changed, disturbed, rng=np.random.default_rng([self.config.seed, step, 5]))
+        self.state["wall_settled_step"] = step
+        events.insert(0, EventRecord(step=step, kind="wall settled", detail={
+            "stones": len(wall_records), "rested": settled.rested, "simulated_s": settled.simulated_s,
+            "reason": settled.reason, "max_translation_m": float(np.max(settled.translations_m)),
+            "max_rotation_deg": float(np.max(settled.rotations_deg)),
+            "fell": [changed[s].stone_id for s in fallen], "disturbed": [changed[s].stone_id for s in disturbed],
+            "refinement": refinement}))
+        self.commit(placements=list(changed.values()), events=events, statuses=statuses)
+        self.records.update(changed)
+        self.report("wall settled", stones=len(wall_records), fell=len(fallen), disturbed=len(disturbed),
+                    max_translation_m=float(np.max(settled.translations_m)), placed=len(self.in_wall()))
+        return True
+
     def top_m(self) -> float:
         return max((float(transform_points(r.T_believed, self.stones[r.stone_id].low_vertices)[:, 2].max())
                     for r in self.in_wall()), default=0.0)
@@ -676,7 +783,6 @@ class _Loop:
 
         events: list[EventRecord] = []
         statuses: list[tuple[str, str, str]] = []
-        changed: dict[int, PlacementRecord] = {}
         new_moved = float(np.linalg.norm(T_new[:3, 3] - T_release[:3, 3]))
         new_turned = float(np.rad2deg(rotation_angle(T_new[:3, :3] @ T_release[:3, :3].T)))
         new = dataclasses.replace(record, T_executed=T_release, T_settled=T_new, status="placed")
@@ -686,59 +792,17 @@ class _Loop:
             events.append(EventRecord(step=record.step, kind=kind, stone_id=stone.id,
                                       detail={"moved_m": new_moved, "turned_deg": new_turned}))
             removed_steps.append(record.step)
-        disturbed = []
-        for r in wall_records:
-            moved = float(np.linalg.norm(truth[r.step][:3, 3] - r.T_settled[:3, 3]))
-            if moved > config.fell_distance_m:
-                events.append(EventRecord(step=record.step, kind="fell", stone_id=r.stone_id,
-                                          detail={"moved_m": moved, "knocked_by": stone.id}))
-                removed_steps.append(r.step)
-            elif moved > config.disturbed_m:
-                disturbed.append(r.step)
-            changed[r.step] = dataclasses.replace(r, T_settled=truth[r.step])
+        changed, knocked_out, disturbed = self.knocked(wall_records, truth, step=record.step, events=events,
+                                                       cause={"knocked_by": stone.id})
+        removed_steps += knocked_out
         changed[record.step] = new
-        for step in removed_steps:
-            gone = changed[step]
-            attempts = self.state["attempts"]
-            attempts[gone.stone_id] = int(attempts.get(gone.stone_id, 0)) + 1
-            retire = attempts[gone.stone_id] >= config.max_attempts_per_stone
-            changed[step] = dataclasses.replace(gone, status="removed", note="taken out by the supervisor")
-            events.append(EventRecord(step=record.step, kind="removed", stone_id=gone.stone_id,
-                                      detail={"retired": retire, "attempts": attempts[gone.stone_id]}))
-            if step != record.step or retire:
-                statuses.append((gone.stone_id, "removed" if retire else "in_inventory",
-                                 f"taken out of build {self.build_id} at step {record.step}"))
+        self.take_out(removed_steps, changed, step=record.step, events=events, statuses=statuses)
         if record.step not in removed_steps:
             statuses.append((stone.id, "placed", f"build {self.build_id}, step {record.step}"))
-        elif not any(s[0] == stone.id for s in statuses):
-            pass  # back in the inventory: its status never left "in_inventory"
+        # else: back in the inventory: its status never left "in_inventory" (or it was retired)
 
         # Map and refine: the new stone, then any disturbed ones, each against the others' twin poses.
-        in_wall_after = {step: r for step, r in changed.items() if r.status in ("placed", "refined")}
-        truth_meshes = [self.ground_mesh] + [(transform_points(r.T_settled, self.stones[r.stone_id].vertices),
-                                              self.stones[r.stone_id].faces) for r in in_wall_after.values()]
-        to_refine = ([record.step] if record.step in in_wall_after else []) + [s for s in disturbed if s in in_wall_after]
-        refinement_detail = {}
-        for step in to_refine:
-            target = in_wall_after[step]
-            target_stone = self.stones[target.stone_id]
-            centre = target.T_settled[:3, 3]
-            across = self.wall.centre_vertex_normals()[np.argmin(np.linalg.norm(self.wall.centre_vertices - centre, axis=1))]
-            sensors = sensor_positions(centre, across=across, config=self.lidar)
-            radius = float(np.linalg.norm(target_stone.low_vertices, axis=1).max())
-            scan = scan_region(truth_meshes, sensors, centre, radius + 0.3, rng=rng, config=self.lidar)
-            known = [PlacedStone(stone=self.stones[r.stone_id], T_world_stone=r.T_believed)
-                     for s, r in in_wall_after.items() if s != step]
-            approximate = target.T_executed if step == record.step else target.T_believed
-            refined = refine_pose(target_stone, approximate, scan.points, ground=self.ground, known=known, rng=rng,
-                                  config=self.refinement)
-            error = pose_error(refined.T_world_stone, target.T_settled)
-            updated = dataclasses.replace(target, T_refined=refined.T_world_stone, status="refined")
-            changed[step] = updated
-            in_wall_after[step] = updated
-            refinement_detail[target.stone_id] = {"ok": refined.ok, "reason": refined.reason,
-                                                  "points": refined.points_used, "rmse_m": refined.rmse_m,
-                                                  "error": [error[0], error[1]]}
+        refinement_detail = self.refine(changed, [record.step] + disturbed, rng=rng, released_step=record.step)
         planned_vs_settled = pose_error(record.T_planned, T_new)
         events.insert(0, EventRecord(step=record.step, kind="placement", stone_id=stone.id, detail={
             "planned_vs_settled": list(planned_vs_settled), "released_moved_m": new_moved, "released_turned_deg": new_turned,

@@ -15,8 +15,8 @@ PLACEMENT_STATUSES = ("planned", "placed", "refined", "removed")
 refined from the LiDAR scan (what the twin believes from then on); taken out of the wall (fell,
 settled badly or failed a probe)."""
 
-EVENT_KINDS = ("inventory", "not picked", "iteration", "placement", "skipped", "fell", "settled badly", "removed", "probe", "rest check",
-               "resume", "finished")
+EVENT_KINDS = ("inventory", "not picked", "iteration", "placement", "skipped", "fell", "settled badly", "removed", "wall settled",
+               "probe", "rest check", "resume", "finished")
 """Kinds of entries in the loop's event log."""
 
 
