@@ -70,3 +70,33 @@ def test_a_scan_that_cannot_be_digitized_goes_back_to_the_site_and_the_others_ar
     assert [s.site_index for s in stored] == [1]
     assert [index for index, _ in not_picked] == [0]
     assert "could not be digitized" in not_picked[0][1]["reason"]
+
+
+def test_stones_stored_by_two_workers_are_the_ones_stored_in_turn_reported_in_site_order():
+    """Each stone lies alone on the site and depends only on its index and the seed: two worker
+    processes store the same stones, poses equal to the last digit, reported in input order."""
+    from drystone.stones.digitize import DigitizeConfig
+
+    wall = example_wall("demo")
+    scene = Scene.flat_ground((-4.0, -8.0), (12.0, 4.0), cell_m=0.5)
+    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
+    config = StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.4), grid_nodes_longest_axis=24, target_faces=800)
+    batch = site_batch(0, seed=2, config=config)[:3]
+    large = type(batch[0])(vertices=batch[0].vertices * 5.0, faces=batch[0].faces, density_kg_m3=batch[0].density_kg_m3,
+                           source=batch[0].source)
+    jobs = [(0, "s-000", batch[0]), (1, "s-001", large), (2, "s-002", batch[1]), (3, "s-003", batch[2])]
+    runs = []
+    for workers in (1, 2):
+        events = []
+        stored = store_stones(jobs, wall=wall, ground=ground, ground_mesh=(scene.ground_vertices, scene.ground_faces), seed=2,
+                              workers=workers, simulated_scan=False, digitize=DigitizeConfig(plausible_size_m=(0.03, 1.5)),
+                              on_stored=lambda item: events.append(("stored", item.site_index)),
+                              on_not_picked=lambda index, detail: events.append(("not picked", index)))
+        runs.append((stored, events))
+    (one, one_events), (two, two_events) = runs
+    assert one_events == two_events == [("stored", 0), ("not picked", 1), ("stored", 2), ("stored", 3)]
+    for a, b in zip(one, two):
+        assert a.stone.id == b.stone.id
+        np.testing.assert_array_equal(a.stone.vertices, b.stone.vertices)
+        for name in ("T_site", "T_stored_settled", "T_stored_refined"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

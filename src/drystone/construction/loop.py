@@ -36,6 +36,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -325,7 +326,6 @@ class _Loop:
             e.stone_id: (np.asarray(e.detail["T_stored_refined"]), np.asarray(e.detail["T_stored_settled"]))
             for e in events if e.kind == "inventory" and e.stone_id and "T_stored_refined" in e.detail}
         self.handling = HandlingConfig(attempts=self.config.grasp_attempts) if self.config.grasp_planning else None
-        self._finder = None
         self.lidar = SiteLidarConfig()
         self.refinement = RefinementConfig()
         self.started = time.perf_counter()
@@ -465,13 +465,14 @@ class _Loop:
             self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
             store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
                          lidar=self.lidar, refinement=self.refinement, workers=self.workers,
-                         simulated_scan=self.config.simulated_scan, handling=self.handling, finder=self.finder(),
+                         simulated_scan=self.config.simulated_scan, handling=self.handling, finder_factory=self.finder_factory(),
                          on_stored=self.stored, on_not_picked=self.not_picked_at)
 
-    def finder(self):
-        if self._finder is None and self.handling is not None:
-            self._finder = perception_finder() if self.config.finding == "perception" else true_segment_finder(self.lidar)
-        return self._finder
+    def finder_factory(self):
+        """How the site's workers make their finder (`store_stones`): picklable."""
+        if self.config.finding == "perception":
+            return perception_finder
+        return partial(true_segment_finder, self.lidar)
 
     def stored(self, item: StoredStone) -> None:
         stone = item.stone

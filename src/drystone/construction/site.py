@@ -25,9 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import trimesh
@@ -180,6 +182,108 @@ def _resting_start(vertices: np.ndarray, xy: np.ndarray, yaw: float, ground_z: f
     return make_transform(R, [xy[0], xy[1], ground_z - lowest + 0.02])
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class _Storing:
+    """What storing one site stone needs, the same in the caller and in a worker process."""
+
+    wall: WallTarget
+    ground: HeightField
+    ground_mesh: tuple[np.ndarray, np.ndarray]
+    seed: int
+    scan: InHandScanConfig
+    digitize: DigitizeConfig
+    lidar: SiteLidarConfig
+    refinement: RefinementConfig
+    physics: PhysicsConfig
+    simulated_scan: bool
+    handling: HandlingConfig | None
+
+
+class _SiteStorer:
+    """Stores site stones one by one with its own physics world and finder: in the caller, or one
+    per worker process (`_start_worker`). Each stone depends only on its site index and the seed."""
+
+    def __init__(self, storing: _Storing, finder: SiteFinder) -> None:
+        self.storing = storing
+        self.finder = finder
+        self.world = PhysicsWorld(*storing.ground_mesh, config=storing.physics)
+
+    def close(self) -> None:
+        self.world.close()
+
+    def pick(self, index: int, site_stone: SiteStone, body: RigidBody, rng: np.random.Generator) -> tuple[dict, bool]:
+        """Find and grasp the stone lying at ``body``'s pose: (its provenance detail, picked)."""
+        storing = self.storing
+        meshes = [storing.ground_mesh, (transform_points(body.T_world_body, site_stone.vertices), site_stone.faces)]
+        found = self.finder(meshes, 1, rng)
+        if found is None:
+            return {"reason": "not found on the site"}, False
+        result = pick_from_site(found.segment_world, found.obstacles_world, body, storing.ground, rng=rng,
+                                config=storing.handling)
+        detail = {**found.detail, "grasp": "planned on the map segment, executed in MuJoCo (drystone.construction.handling)",
+                  "site_pick": result.detail()}
+        return detail, result.ok
+
+    def store(self, index: int, stone_id: str, site_stone: SiteStone) -> StoredStone | tuple[int, dict]:
+        """The stone lying at site index ``index``: picked (with handling), scanned in hand, digitized
+        and set down in its stock slot; or ``(index, detail)`` when it stays on the site."""
+        storing = self.storing
+        ground, wall, world = storing.ground, storing.wall, self.world
+        rng = np.random.default_rng([storing.seed, index, 2])
+        site_xy = stock_slot(index, wall) + np.array([0.0, -1.2])
+        mesh = site_stone.mesh
+        mesh.density = site_stone.density_kg_m3
+        site_start = _resting_start(site_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
+        site_body = _hull_body(f"site-{index}", site_stone.vertices, float(mesh.mass),
+                               np.asarray(mesh.moment_inertia, dtype=float), site_start)
+        T_site = world.drop(site_body).T_world_body_final
+        picked = {}
+        if storing.handling is not None:
+            picked, ok = self.pick(index, site_stone, site_body.with_pose(T_site), rng)
+            if not ok:
+                return index, picked
+        # the in-hand scan, once the stone is in the gripper
+        digitize_seed = int(np.random.SeedSequence([storing.seed, index, 1]).generate_state(1)[0])
+        stone, truth = _digitize_site_stone((stone_id, site_stone, digitize_seed, storing.scan, storing.digitize,
+                                             storing.simulated_scan))
+        if stone is None:
+            return index, {"reason": f"the in-hand scan could not be digitized ({truth})"}
+        if picked:
+            stone = dataclasses.replace(stone, provenance={**stone.provenance, **picked})
+        release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
+                                 float(ground.heights_m.min()))
+        settled = world.drop(_hull_body(stone.id, stone.low_vertices, stone.mass.mass_kg, stone.mass.inertia_kg_m2,
+                                        release)).T_world_body_final
+        centre = settled[:3, 3]
+        sensors = sensor_positions(centre, across=np.array([0.0, -1.0, 0.0]), config=storing.lidar)
+        scan_result = scan_region([storing.ground_mesh, (transform_points(settled, stone.vertices), stone.faces)], sensors,
+                                  centre, float(np.linalg.norm(stone.low_vertices, axis=1).max()) + 0.3, rng=rng,
+                                  config=storing.lidar)
+        refined = refine_pose(stone, release, scan_result.points, ground=ground, rng=rng, config=storing.refinement)
+        error = pose_error(refined.T_world_stone, settled)
+        digitization = {} if truth is None else {"volume_error": truth.volume_error, "chamfer_m": truth.chamfer_m,
+                                                  "centroid_error_m": truth.centroid_error_m}
+        return StoredStone(stone=stone, site_index=index, T_site=T_site, T_stored_settled=settled,
+                           T_stored_refined=refined.T_world_stone,
+                           digitization={**digitization, "refinement_error": [error[0], error[1]], "refined": refined.ok})
+
+
+_worker_storer: _SiteStorer | None = None
+
+
+def _start_worker(storing: _Storing, finder_factory: Callable[[], SiteFinder]) -> None:
+    global _worker_storer
+    if "torch" in sys.modules:  # one thread per worker, and no OpenMP pool in a fork
+        sys.modules["torch"].set_num_threads(1)
+    _worker_storer = _SiteStorer(storing, finder_factory())
+    if "torch" in sys.modules:  # imported by the finder (the perception network)
+        sys.modules["torch"].set_num_threads(1)
+
+
+def _store_in_worker(job: tuple[int, str, SiteStone]) -> StoredStone | tuple[int, dict]:
+    return _worker_storer.store(*job)
+
+
 def store_stones(
     generated: Sequence[tuple[int, str, SiteStone]],
     *,
@@ -196,6 +300,7 @@ def store_stones(
     simulated_scan: bool = True,
     handling: HandlingConfig | None = None,
     finder: SiteFinder | None = None,
+    finder_factory: Callable[[], SiteFinder] | None = None,
     on_stored: Callable[[StoredStone], None] | None = None,
     on_not_picked: Callable[[int, dict], None] | None = None,
 ) -> list[StoredStone]:
@@ -204,79 +309,44 @@ def store_stones(
     is digitized from its true mesh (a perfect scan: faster, for tests). With ``handling`` the pick
     is planned on the stone's map segment (from ``finder``, default `true_segment_finder`) and
     executed in MuJoCo; a stone that is not found, that no grasp holds, or whose scan cannot be
-    digitized stays on the site and ``on_not_picked(site_index, detail)`` is called instead."""
+    digitized stays on the site and ``on_not_picked(site_index, detail)`` is called instead.
+
+    Each stone lies alone on the site and depends only on its index and ``seed``, so with
+    ``workers`` > 1 the stones are stored in that many worker processes (each with its own finder
+    from the picklable ``finder_factory``, default `true_segment_finder`) and the results are the
+    same; a ``finder`` given without a factory runs in this process, one stone after another. The
+    workers are forks of this process, as the planner's (`drystone.planning.executor`); each sets
+    the perception network to one thread before it runs, so no OpenMP thread pool is needed in a
+    fork (libgomp's is not fork-safe: `drystone.sim.convex`). Multiprocessing's forkserver would
+    avoid the question but runs the caller's main script again in every worker."""
     if not generated:
         return []
-    jobs = [(stone_id, g, int(np.random.SeedSequence([seed, index, 1]).generate_state(1)[0]), scan, digitize, simulated_scan)
-            for index, stone_id, g in generated]
-    digitizer = _digitize_site_stone
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    world = PhysicsWorld(*ground_mesh, config=physics)
-    finder = finder if finder is not None else true_segment_finder(lidar)
+    storing = _Storing(wall=wall, ground=ground, ground_mesh=ground_mesh, seed=seed, scan=scan, digitize=digitize,
+                       lidar=lidar, refinement=refinement, physics=physics, simulated_scan=simulated_scan, handling=handling)
+    workers = min(workers or os.cpu_count() or 1, len(generated))
+    if finder is not None and finder_factory is None:
+        workers = 1
     stored = []
 
-    def pick(index: int, site_stone: SiteStone, body: RigidBody, rng: np.random.Generator) -> dict | None:
-        """Find and grasp the stone lying at ``body``'s pose; the detail for its provenance, or None (not picked)."""
-        meshes = [ground_mesh, (transform_points(body.T_world_body, site_stone.vertices), site_stone.faces)]
-        found = finder(meshes, 1, rng)
-        if found is None:
-            if on_not_picked is not None:
-                on_not_picked(index, {"reason": "not found on the site"})
-            return None
-        result = pick_from_site(found.segment_world, found.obstacles_world, body, ground, rng=rng, config=handling)
-        detail = {**found.detail, "grasp": "planned on the map segment, executed in MuJoCo (drystone.construction.handling)",
-                  "site_pick": result.detail()}
-        if not result.ok:
-            if on_not_picked is not None:
-                on_not_picked(index, detail)
-            return None
-        return detail
+    def deliver(outcome: StoredStone | tuple[int, dict]) -> None:
+        if isinstance(outcome, StoredStone):
+            stored.append(outcome)
+            if on_stored is not None:
+                on_stored(outcome)
+        elif on_not_picked is not None:
+            on_not_picked(*outcome)
 
-    def finish(index: int, site_stone: SiteStone, stone: Stone | None, truth) -> None:
-        if stone is None:
-            if on_not_picked is not None:
-                on_not_picked(index, {"reason": f"the in-hand scan could not be digitized ({truth})"})
-            return
-        rng = np.random.default_rng([seed, index, 2])
-        site_xy = stock_slot(index, wall) + np.array([0.0, -1.2])
-        mesh = site_stone.mesh
-        mesh.density = site_stone.density_kg_m3
-        site_start = _resting_start(site_stone.vertices, site_xy, rng.uniform(0, 2 * np.pi), float(ground.heights_m.min()))
-        site_body = _hull_body(f"site-{index}", site_stone.vertices, float(mesh.mass),
-                               np.asarray(mesh.moment_inertia, dtype=float), site_start)
-        T_site = world.drop(site_body).T_world_body_final
-        if handling is not None:
-            picked = pick(index, site_stone, site_body.with_pose(T_site), rng)
-            if picked is None:
-                return
-            stone = dataclasses.replace(stone, provenance={**stone.provenance, **picked})
-        release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
-                                 float(ground.heights_m.min()))
-        settled = world.drop(_hull_body(stone.id, stone.low_vertices, stone.mass.mass_kg, stone.mass.inertia_kg_m2,
-                                        release)).T_world_body_final
-        centre = settled[:3, 3]
-        sensors = sensor_positions(centre, across=np.array([0.0, -1.0, 0.0]), config=lidar)
-        scan_result = scan_region([ground_mesh, (transform_points(settled, stone.vertices), stone.faces)], sensors, centre,
-                                  float(np.linalg.norm(stone.low_vertices, axis=1).max()) + 0.3, rng=rng, config=lidar)
-        refined = refine_pose(stone, release, scan_result.points, ground=ground, rng=rng, config=refinement)
-        error = pose_error(refined.T_world_stone, settled)
-        digitization = {} if truth is None else {"volume_error": truth.volume_error, "chamfer_m": truth.chamfer_m,
-                                                  "centroid_error_m": truth.centroid_error_m}
-        item = StoredStone(stone=stone, site_index=index, T_site=T_site, T_stored_settled=settled,
-                           T_stored_refined=refined.T_world_stone,
-                           digitization={**digitization, "refinement_error": [error[0], error[1]], "refined": refined.ok})
-        stored.append(item)
-        if on_stored is not None:
-            on_stored(item)
-
-    try:
-        if workers <= 1:
-            for (index, _, g), (stone, truth) in zip(generated, map(digitizer, jobs)):
-                finish(index, g, stone, truth)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for (index, _, g), (stone, truth) in zip(generated, pool.map(digitizer, jobs)):
-                    finish(index, g, stone, truth)
-    finally:
-        world.close()
+    if workers <= 1:
+        storer = _SiteStorer(storing, finder if finder is not None else
+                             (finder_factory or partial(true_segment_finder, lidar))())
+        try:
+            for job in generated:
+                deliver(storer.store(*job))
+        finally:
+            storer.close()
+        return stored
+    with ProcessPoolExecutor(max_workers=workers, initializer=_start_worker,
+                             initargs=(storing, finder_factory or partial(true_segment_finder, lidar))) as pool:
+        for outcome in pool.map(_store_in_worker, generated):
+            deliver(outcome)
     return stored
