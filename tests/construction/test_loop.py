@@ -88,6 +88,8 @@ def test_a_killed_build_resumes_from_its_last_step(tmp_path):
         _check_consistent(database, 1)
         after = database.placements(1)
         assert any(e.kind == "resume" for e in database.events(1))
+        # after the resumed run's placements the whole wall settled (`_Loop.settle_wall`)
+        assert any(e.kind == "wall settled" for e in database.events(1))
         # Nothing committed before the kill changed, except what later settling legitimately moved.
         for old, new in zip(before, after):
             assert (old.stone_id, old.iteration) == (new.stone_id, new.iteration)
@@ -215,7 +217,22 @@ def test_the_whole_wall_settles_after_an_iteration_under_the_supervisor(tmp_path
         assert abs(records["b1-001"].T_refined[2, 3] - records["b1-001"].T_settled[2, 3]) < 0.03
         settled = [e for e in database.events(build_id) if e.kind == "wall settled"]
         assert len(settled) == 1 and settled[0].detail["fell"] == ["b1-002"] and settled[0].detail["disturbed"] == ["b1-001"]
+        assert settled[0].step == 2  # the iteration's last step, not the next placement's
         assert [e.stone_id for e in database.events(build_id) if e.kind == "fell"] == ["b1-002"]
         assert not loop.settle_wall()
-        # a new loop (a resumed run) knows it ran at this step
+        # a new loop (a resumed run) knows it ran after the last placement
         assert not _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None).settle_wall()
+
+
+def test_the_whole_wall_is_not_settled_when_that_is_turned_off(tmp_path, make_stone):
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 0.0, 0.6)  # in the air: it would fall
+    config = BuildConfig(**{**TINY, "settle_whole_wall": False})
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [(make_stone("b1-000", extents_m=(0.3, 0.25, 0.2)), T)], config)
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        assert not loop.settle_wall()
+        assert [r.status for r in database.placements(build_id)] == ["refined"]

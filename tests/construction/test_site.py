@@ -100,3 +100,31 @@ def test_stones_stored_by_two_workers_are_the_ones_stored_in_turn_reported_in_si
         np.testing.assert_array_equal(a.stone.vertices, b.stone.vertices)
         for name in ("T_site", "T_stored_settled", "T_stored_refined"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_picks_planned_by_two_workers_are_the_ones_planned_in_turn():
+    """With grasp planning, each worker makes its own finder from the (picklable) factory; the
+    picks, stored poses and digitized stones are those of one process."""
+    import pickle
+    from functools import partial
+
+    from drystone.construction.finding import true_segment_finder
+    from drystone.construction.handling import HandlingConfig
+    from drystone.sim.lidar import SiteLidarConfig
+
+    wall = example_wall("demo")
+    scene = Scene.flat_ground((-4.0, -8.0), (12.0, 4.0), cell_m=0.5)
+    ground = HeightField.from_mesh(scene.ground_vertices, scene.ground_faces)
+    config = StoneGeneratorConfig(intermediate_axis_range_m=(0.35, 0.4), grid_nodes_longest_axis=24, target_faces=800)
+    jobs = [(k, f"s-{k:03d}", g) for k, g in enumerate(site_batch(0, seed=4, config=config)[:2])]
+    factory = pickle.loads(pickle.dumps(partial(true_segment_finder, SiteLidarConfig())))
+    runs = [store_stones(jobs, wall=wall, ground=ground, ground_mesh=(scene.ground_vertices, scene.ground_faces), seed=4,
+                         workers=workers, simulated_scan=False, handling=HandlingConfig(), finder_factory=factory)
+            for workers in (1, 2)]
+    assert [s.site_index for s in runs[0]] == [s.site_index for s in runs[1]] and runs[0]
+    for a, b in zip(*runs):
+        assert a.stone.provenance["site_pick"]["ok"] and "map segment" in a.stone.provenance["grasp"]
+        assert {k: v for k, v in a.stone.provenance["site_pick"].items() if k != "planning_time_s"} == \
+            {k: v for k, v in b.stone.provenance["site_pick"].items() if k != "planning_time_s"}
+        for name in ("T_site", "T_stored_settled", "T_stored_refined"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

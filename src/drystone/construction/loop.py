@@ -469,7 +469,9 @@ class _Loop:
                          on_stored=self.stored, on_not_picked=self.not_picked_at)
 
     def finder_factory(self):
-        """How the site's workers make their finder (`store_stones`): picklable."""
+        """How the site's workers make their finder (`store_stones`; picklable); None without grasp planning."""
+        if self.handling is None:
+            return None
         if self.config.finding == "perception":
             return perception_finder
         return partial(true_segment_finder, self.lidar)
@@ -667,10 +669,10 @@ class _Loop:
         return changed, fallen, disturbed
 
     def take_out(self, removed_steps: list[int], changed: dict[int, PlacementRecord], *, step: int,
-                 events: list[EventRecord], statuses: list[tuple[str, str, str]]) -> None:
-        """The supervisor takes the stones of ``removed_steps`` out of the wall: back to the
-        inventory, or retired after max_attempts_per_stone. The stone released at ``step`` itself
-        keeps its status (it never left the inventory) unless retired."""
+                 events: list[EventRecord], statuses: list[tuple[str, str, str]], released_step: int | None = None) -> None:
+        """The supervisor takes the stones of ``removed_steps`` out of the wall (events at ``step``):
+        back to the inventory, or retired after max_attempts_per_stone. The stone just released at
+        ``released_step`` keeps its status (it never left the inventory) unless retired."""
         attempts = self.state["attempts"]
         for removed in removed_steps:
             gone = changed[removed]
@@ -679,7 +681,7 @@ class _Loop:
             changed[removed] = dataclasses.replace(gone, status="removed", note="taken out by the supervisor")
             events.append(EventRecord(step=step, kind="removed", stone_id=gone.stone_id,
                                       detail={"retired": retire, "attempts": attempts[gone.stone_id]}))
-            if removed != step or retire:
+            if removed != released_step or retire:
                 statuses.append((gone.stone_id, "removed" if retire else "in_inventory",
                                  f"taken out of build {self.build_id} at step {step}"))
 
@@ -719,13 +721,16 @@ class _Loop:
         placements (the issue's "settle the whole wall"): each placement settles only the stones
         near it and holds the rest (cheaper, and soft contacts make a held wall creep less), so
         this is where a load that reached farther shows. Stones moved past fell_distance_m are
-        taken out, those past disturbed_m mapped and refined again; all keep their new truth.
-        Returns whether it ran (not when off, with an empty wall, or already run at this step)."""
+        taken out; those moved past disturbed_m, or moved at all (5 mm) while their twin pose is
+        now off by more than disturbed_m (creep adding up), are mapped and refined again; all keep
+        their new truth. The events are logged at the iteration's last step. Returns whether it
+        ran: not when off, with an empty wall, or when no placement was executed since it last ran."""
         wall_records = self.in_wall()
+        since = int(self.state.get("wall_settled_step", 0))
         if (not self.config.settle_whole_wall or not wall_records
-                or int(self.state.get("wall_settled_step", 0)) >= self.step):
+                or not any(r.T_executed is not None for s, r in self.records.items() if s >= since)):
             return False
-        step = self.step
+        step = self.step - 1
         bodies = [self.body(self.stones[r.stone_id], r.T_settled) for r in wall_records]
         with PhysicsWorld(*self.ground_mesh, config=PhysicsConfig(max_time_s=self.config.settle_time_s)) as world:
             settled = world.settle(bodies)
@@ -734,9 +739,13 @@ class _Loop:
         statuses: list[tuple[str, str, str]] = []
         changed, fallen, disturbed = self.knocked(wall_records, truth, step=step, events=events,
                                                   cause={"knocked_by": None, "while": "the whole wall settled"})
+        crept = [r.step for r in wall_records if r.step not in fallen and r.step not in disturbed
+                 and np.linalg.norm(truth[r.step][:3, 3] - r.T_settled[:3, 3]) > 0.005
+                 and np.linalg.norm(truth[r.step][:3, 3] - r.T_believed[:3, 3]) > self.config.disturbed_m]
+        disturbed = sorted(disturbed + crept)
         self.take_out(fallen, changed, step=step, events=events, statuses=statuses)
         refinement = self.refine(changed, disturbed, rng=np.random.default_rng([self.config.seed, step, 5]))
-        self.state["wall_settled_step"] = step
+        self.state["wall_settled_step"] = self.step
         events.insert(0, EventRecord(step=step, kind="wall settled", detail={
             "stones": len(wall_records), "rested": settled.rested, "simulated_s": settled.simulated_s,
             "reason": settled.reason, "max_translation_m": float(np.max(settled.translations_m)),
@@ -797,7 +806,8 @@ class _Loop:
                                                        cause={"knocked_by": stone.id})
         removed_steps += knocked_out
         changed[record.step] = new
-        self.take_out(removed_steps, changed, step=record.step, events=events, statuses=statuses)
+        self.take_out(removed_steps, changed, step=record.step, events=events, statuses=statuses,
+                      released_step=record.step)
         if record.step not in removed_steps:
             statuses.append((stone.id, "placed", f"build {self.build_id}, step {record.step}"))
         # else: back in the inventory: its status never left "in_inventory" (or it was retired)

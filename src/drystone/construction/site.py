@@ -24,10 +24,12 @@ of real stones, in file-name order).
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 
@@ -203,19 +205,28 @@ class _SiteStorer:
     """Stores site stones one by one with its own physics world and finder: in the caller, or one
     per worker process (`_start_worker`). Each stone depends only on its site index and the seed."""
 
-    def __init__(self, storing: _Storing, finder: SiteFinder) -> None:
+    def __init__(self, storing: _Storing, finder: SiteFinder | Callable[[], SiteFinder] | None, *,
+                 is_factory: bool) -> None:
         self.storing = storing
-        self.finder = finder
+        self._finder = None if is_factory else finder
+        self._factory = finder if is_factory else None
         self.world = PhysicsWorld(*storing.ground_mesh, config=storing.physics)
 
     def close(self) -> None:
         self.world.close()
 
+    def finder(self) -> SiteFinder:
+        """Made on the first pick (the perception network is loaded only when a stone is found)."""
+        if self._finder is None:
+            self._finder = (self._factory or partial(true_segment_finder, self.storing.lidar))()
+        return self._finder
+
     def pick(self, index: int, site_stone: SiteStone, body: RigidBody, rng: np.random.Generator) -> tuple[dict, bool]:
         """Find and grasp the stone lying at ``body``'s pose: (its provenance detail, picked)."""
         storing = self.storing
         meshes = [storing.ground_mesh, (transform_points(body.T_world_body, site_stone.vertices), site_stone.faces)]
-        found = self.finder(meshes, 1, rng)
+        with _one_torch_thread():
+            found = self.finder()(meshes, 1, rng)
         if found is None:
             return {"reason": "not found on the site"}, False
         result = pick_from_site(found.segment_world, found.obstacles_world, body, storing.ground, rng=rng,
@@ -247,7 +258,7 @@ class _SiteStorer:
         stone, truth = _digitize_site_stone((stone_id, site_stone, digitize_seed, storing.scan, storing.digitize,
                                              storing.simulated_scan))
         if stone is None:
-            return index, {"reason": f"the in-hand scan could not be digitized ({truth})"}
+            return index, {**picked, "reason": f"the in-hand scan could not be digitized ({truth})"}
         if picked:
             stone = dataclasses.replace(stone, provenance={**stone.provenance, **picked})
         release = _resting_start(stone.low_vertices, stock_slot(index, wall), rng.uniform(0, 2 * np.pi),
@@ -268,16 +279,29 @@ class _SiteStorer:
                            digitization={**digitization, "refinement_error": [error[0], error[1]], "refined": refined.ok})
 
 
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """The perception network on one thread, wherever it runs: its results do not depend on how
+    the stones were shared among processes, and a forked worker needs no OpenMP thread pool
+    (libgomp's is not fork-safe: `drystone.sim.convex`). Without torch loaded, nothing to do."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 _worker_storer: _SiteStorer | None = None
 
 
-def _start_worker(storing: _Storing, finder_factory: Callable[[], SiteFinder]) -> None:
+def _start_worker(storing: _Storing, finder_factory: Callable[[], SiteFinder] | None) -> None:
     global _worker_storer
-    if "torch" in sys.modules:  # one thread per worker, and no OpenMP pool in a fork
-        sys.modules["torch"].set_num_threads(1)
-    _worker_storer = _SiteStorer(storing, finder_factory())
-    if "torch" in sys.modules:  # imported by the finder (the perception network)
-        sys.modules["torch"].set_num_threads(1)
+    _worker_storer = _SiteStorer(storing, finder_factory, is_factory=True)
 
 
 def _store_in_worker(job: tuple[int, str, SiteStone]) -> StoredStone | tuple[int, dict]:
@@ -315,10 +339,10 @@ def store_stones(
     ``workers`` > 1 the stones are stored in that many worker processes (each with its own finder
     from the picklable ``finder_factory``, default `true_segment_finder`) and the results are the
     same; a ``finder`` given without a factory runs in this process, one stone after another. The
-    workers are forks of this process, as the planner's (`drystone.planning.executor`); each sets
-    the perception network to one thread before it runs, so no OpenMP thread pool is needed in a
-    fork (libgomp's is not fork-safe: `drystone.sim.convex`). Multiprocessing's forkserver would
-    avoid the question but runs the caller's main script again in every worker."""
+    workers are forks of this process, as the planner's (`drystone.planning.executor`), and the
+    perception network runs on one thread in them and in this process (`_one_torch_thread`).
+    Multiprocessing's forkserver would avoid forking but runs the caller's main script again in
+    every worker."""
     if not generated:
         return []
     storing = _Storing(wall=wall, ground=ground, ground_mesh=ground_mesh, seed=seed, scan=scan, digitize=digitize,
@@ -337,16 +361,16 @@ def store_stones(
             on_not_picked(*outcome)
 
     if workers <= 1:
-        storer = _SiteStorer(storing, finder if finder is not None else
-                             (finder_factory or partial(true_segment_finder, lidar))())
+        storer = (_SiteStorer(storing, finder, is_factory=False) if finder is not None
+                  else _SiteStorer(storing, finder_factory, is_factory=True))
         try:
             for job in generated:
                 deliver(storer.store(*job))
         finally:
             storer.close()
         return stored
-    with ProcessPoolExecutor(max_workers=workers, initializer=_start_worker,
-                             initargs=(storing, finder_factory or partial(true_segment_finder, lidar))) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                             initializer=_start_worker, initargs=(storing, finder_factory)) as pool:
         for outcome in pool.map(_store_in_worker, generated):
             deliver(outcome)
     return stored

@@ -10,6 +10,7 @@ the planner code does not change.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -43,8 +44,10 @@ class LocalExecutor:
             for job in jobs:
                 yield function(job, **shared)
             return
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), initializer=_receive,
-                                 initargs=(function, shared)) as pool:
+        # forks, as on Linux before Python 3.14 (forkserver and spawn run the caller's main script
+        # again in every worker)
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=multiprocessing.get_context("fork"),
+                                 initializer=_receive, initargs=(function, shared)) as pool:
             yield from pool.map(_run, jobs)
 
 
