@@ -9,7 +9,8 @@ stones of the paper's size range (mean mass 997 +- 438 kg: intermediate axes 0.5
 planner at the paper's settings. It may run for hours: the twin database ``--db`` holds all
 progress; each run does at most ``--iterations`` planner iterations and a later run with the same
 ``--db`` resumes the build (killing it is safe too). Once the build has finished (or with
-``--report``) it checks that every stone is at rest, probes the stones, runs the global checks and
+``--report``; ``--iterations 0 --report`` for the report alone, the build left as it is) it
+checks that every stone is at rest, probes the stones, runs the global checks and
 writes the report, and prints the figures beside the paper's.
 
 Paper (Results, freestanding wall): 109 stones, median positional error 0.108 m, mean pose error
@@ -29,7 +30,8 @@ import time
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--db", default="freestanding.db", help="the twin database holding the build (resumed if running)")
-    parser.add_argument("--iterations", type=int, default=5, help="planner iterations in this run")
+    parser.add_argument("--iterations", type=int, default=5,
+                        help="planner iterations in this run (0 with --report: only the report of the build as it stands)")
     parser.add_argument("--stones", type=int, default=300, help="generated stones on the site")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--seeds", type=int, default=20_000)
@@ -58,9 +60,10 @@ def main() -> None:
 
     with Inventory(args.db) as database:
         builds = database.builds()
-        config = BuildConfig(site_stones=args.stones, stone_size_range_m=(0.5, 1.2), seed=args.seed, planner_seeds=args.seeds,
-                             planner_top=args.top, planner_passes=args.passes, max_iterations=args.iterations)
-        if builds and builds[-1]["status"] == "running":
+        if builds and builds[-1]["status"] == "running" and args.iterations == 0:
+            outcome = None
+            print(f"build {builds[-1]['id']} in {database.url} is running; --iterations 0: the report of it as it stands")
+        elif builds and builds[-1]["status"] == "running":
             print(f"resuming build {builds[-1]['id']} in {database.url}")
             outcome = resume_build(database, int(builds[-1]["id"]), parts=parts, workers=args.workers, progress=progress,
                                    max_iterations=args.iterations)
@@ -68,6 +71,9 @@ def main() -> None:
             outcome = None
             print(f"build {builds[-1]['id']} in {database.url} is {builds[-1]['status']}: {builds[-1]['reason']}")
         else:
+            config = BuildConfig(site_stones=args.stones, stone_size_range_m=(0.5, 1.2), seed=args.seed,
+                                 planner_seeds=args.seeds, planner_top=args.top, planner_passes=args.passes,
+                                 max_iterations=args.iterations)
             outcome = build_wall(example_design("freestanding"), database=database, config=config, parts=parts,
                                  workers=args.workers, progress=progress)
         build = database.builds()[-1]
