@@ -103,6 +103,8 @@ def test_build_config_round_trips_and_refuses_unknown_settings():
     assert BuildConfig.from_dict(config.to_dict()) == config
     with pytest.raises(Exception, match="unknown build settings"):
         BuildConfig.from_dict({**config.to_dict(), "colour": "red"})
+    with pytest.raises(Exception, match="whole_wall_settle_time_s"):
+        BuildConfig(**TINY, whole_wall_settle_time_s=0.0)
 
 
 def _wall_of(database: Inventory, placed: list, config: BuildConfig) -> int:
@@ -218,6 +220,7 @@ def test_the_whole_wall_settles_after_an_iteration_under_the_supervisor(tmp_path
         settled = [e for e in database.events(build_id) if e.kind == "wall settled"]
         assert len(settled) == 1 and settled[0].detail["fell"] == ["b1-002"] and settled[0].detail["disturbed"] == ["b1-001"]
         assert settled[0].step == 2  # the iteration's last step, not the next placement's
+        assert settled[0].detail["rested"] and settled[0].detail["simulated_s"] <= config.whole_wall_settle_time_s
         assert [e.stone_id for e in database.events(build_id) if e.kind == "fell"] == ["b1-002"]
         assert not loop.settle_wall()
         # a new loop (a resumed run) knows it ran after the last placement

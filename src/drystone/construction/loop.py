@@ -185,6 +185,11 @@ class BuildConfig:
     settle_whole_wall: bool = True
     """After each planner iteration's placements, settle the whole wall with every stone free
     (`_Loop.settle_wall`): stones that fall are taken out, disturbed ones refined."""
+    whole_wall_settle_time_s: float = 12.0
+    """Simulated seconds the whole wall may take to come to rest (it stops as soon as every stone
+    rests). On the freestanding build at 83 stones a settle of 3 s ended with a collapse under way
+    (a stone 0.4 m from where it started, still moving), and the final rest check moved six stones
+    up to 0.8 m further."""
 
     def __post_init__(self) -> None:
         if self.site_stones < 1 or not 1 <= self.inventory_min <= self.inventory_max:
@@ -199,6 +204,8 @@ class BuildConfig:
             raise InputError(f"finding must be one of {FINDINGS}, got {self.finding!r}")
         if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1:
             raise InputError("max_attempts_per_stone, max_iterations, release_attempts and grasp_attempts must be >= 1")
+        if not (np.isfinite(self.whole_wall_settle_time_s) and self.whole_wall_settle_time_s > 0):
+            raise InputError(f"whole_wall_settle_time_s must be positive, got {self.whole_wall_settle_time_s}")
         if self.max_take_outs < 0 or self.take_out_candidates < 1:
             raise InputError(f"max_take_outs must be >= 0 and take_out_candidates >= 1, got {self.max_take_outs}, "
                              f"{self.take_out_candidates}")
@@ -732,7 +739,8 @@ class _Loop:
             return False
         step = self.step - 1
         bodies = [self.body(self.stones[r.stone_id], r.T_settled) for r in wall_records]
-        with PhysicsWorld(*self.ground_mesh, config=PhysicsConfig(max_time_s=self.config.settle_time_s)) as world:
+        limit = PhysicsConfig(max_time_s=self.config.whole_wall_settle_time_s)
+        with PhysicsWorld(*self.ground_mesh, config=limit) as world:
             settled = world.settle(bodies)
         truth = {r.step: T for r, T in zip(wall_records, settled.T_world_body_final)}
         events: list[EventRecord] = []
