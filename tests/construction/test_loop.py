@@ -124,22 +124,24 @@ def _wall_of(database: Inventory, placed: list, config: BuildConfig) -> int:
     return build_id
 
 
+def _at(x: float, z: float) -> np.ndarray:
+    """A pose translated to (x, 0, z)."""
+    T = np.eye(4)
+    T[:3, 3] = (x, 0.0, z)
+    return T
+
+
 def test_take_out_sets_aside_a_stone_nothing_rests_on(tmp_path, make_stone):
     """Stuck with the top short of the design, the supervisor takes out the small stone lying on
     the big one, never the big one it rests on (without it the small one falls 20 cm)."""
     from drystone.construction.loop import _Loop
     from drystone.planning.physics_check import ConvexPartsCache
 
-    def at(x, z):
-        T = np.eye(4)
-        T[:3, 3] = (x, 0.0, z)
-        return T
-
     big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
     small = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
     config = BuildConfig(**{**TINY, "simulated_scan": False})
     with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
-        build_id = _wall_of(database, [(big, at(1.0, 0.1)), (small, at(1.0, 0.3))], config)
+        build_id = _wall_of(database, [(big, _at(1.0, 0.1)), (small, _at(1.0, 0.3))], config)
         loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
         assert loop.take_out_beside_unreached_top()
         statuses = {row["id"]: row["status"] for row in database.list()}
@@ -196,17 +198,12 @@ def test_the_whole_wall_settles_after_an_iteration_under_the_supervisor(tmp_path
     from drystone.construction.loop import _Loop
     from drystone.planning.physics_check import ConvexPartsCache
 
-    def at(x, z):
-        T = np.eye(4)
-        T[:3, 3] = (x, 0.0, z)
-        return T
-
     big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
     dropping = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
     hovering = make_stone("b1-002", extents_m=(0.3, 0.25, 0.2))
     config = BuildConfig(**TINY)
     with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
-        build_id = _wall_of(database, [(big, at(1.0, 0.1)), (dropping, at(0.8, 0.38)), (hovering, at(2.4, 0.6))], config)
+        build_id = _wall_of(database, [(big, _at(1.0, 0.1)), (dropping, _at(0.8, 0.38)), (hovering, _at(2.4, 0.6))], config)
         loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
         assert loop.settle_wall()
         records = {r.stone_id: r for r in database.placements(build_id)}
