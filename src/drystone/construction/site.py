@@ -225,8 +225,9 @@ class _SiteStorer:
         """Find and grasp the stone lying at ``body``'s pose: (its provenance detail, picked)."""
         storing = self.storing
         meshes = [storing.ground_mesh, (transform_points(body.T_world_body, site_stone.vertices), site_stone.faces)]
+        finder = self.finder()  # first, so that the network it may load runs on one thread too
         with _one_torch_thread():
-            found = self.finder()(meshes, 1, rng)
+            found = finder(meshes, 1, rng)
         if found is None:
             return {"reason": "not found on the site"}, False
         result = pick_from_site(found.segment_world, found.obstacles_world, body, storing.ground, rng=rng,
