@@ -106,9 +106,11 @@ def test_wall_build_and_seed_planning(tmp_path, capsys):
     assert list((tmp_path / ".drystone-cache" / "convex").glob("stone-0000-*.npz"))
     capsys.readouterr()
     assert main(["plan", "--wall", design, "--inventory", db, "--seeds", "60", "--top", "20", "--passes", "1",
-                 "--workers", "1", "--out", str(tmp_path / "plan")]) in (0, 1)
+                 "--workers", "1", "--grasps", "--out", str(tmp_path / "plan")]) in (0, 1)
     record = json.loads((tmp_path / "plan" / "placements.json").read_text())
     assert set(record) >= {"placements", "timings_s", "counts", "rejections"} and record["counts"]["seeds"] > 0
+    asked = record["counts"]["chosen"] + record["counts"]["no grasp"]  # placements the --grasps check was asked about
+    assert record["counts"]["no grasp"] == record["rejections"]["no grasp"] and (record["timings_s"]["grasps"] > 0) == (asked > 0)
     for placement in record["placements"]:
         assert len(placement["quaternion_wxyz"]) == 4 and len(placement["T_world_stone"]) == 4
     assert trimesh.load(tmp_path / "plan" / "plan.glb").geometry

@@ -587,10 +587,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
     wall, scene, stones = _planning_inputs(args)
     config = PlannerConfig(seeding=SeedingConfig(max_seeds=args.seeds), top=args.top, passes=args.passes, seed=args.seed)
     parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
+    graspable = None
+    if args.grasps:
+        from functools import partial
+
+        import numpy as np
+
+        from drystone.construction.handling import placement_graspable
+        graspable = partial(placement_graspable, scene=scene, rng=np.random.default_rng([args.seed, 6]))
     with _progress() as bar:
         progress = _stage_progress(bar)
         result = plan(scene, wall, stones, config=config, parts=parts, executor=LocalExecutor(args.workers),
-                      progress=progress)
+                      progress=progress, graspable=graspable)
     paths = write_plan(args.out, wall, scene, result, stones)
     timings = ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in result.timings_s.items())
     counts = ", ".join(f"{name} {value}" for name, value in result.counts.items())
@@ -851,6 +859,8 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--top", type=int, default=5_000, help="n_top: registered candidates physics-checked (paper: 5x10^3)")
     planner.add_argument("--passes", type=int, default=2, choices=(1, 2), help="registration-plus-physics passes (paper: 2)")
     planner.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    planner.add_argument("--grasps", action="store_true",
+                         help="return only placements the gripper (grasping/heap.toml) can grasp at the target")
     planner.add_argument("--out", default="plan")
     planner.set_defaults(func=cmd_plan)
     plan = planner.add_subparsers(dest="plan", required=False, metavar="{seeds,register}")

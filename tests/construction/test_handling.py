@@ -10,10 +10,11 @@ from drystone.construction.handling import (
     HandlingConfig,
     pick_for_placement,
     pick_from_site,
+    placement_graspable,
 )
 from drystone.construction.site import site_batch, store_stones
-from drystone.geometry.transforms import make_transform, transform_points
-from drystone.planning.scene import Scene
+from drystone.geometry.transforms import make_transform, rotation_about_axis, transform_points
+from drystone.planning.scene import PlacedStone, Scene
 from drystone.planning.wall import example_wall
 from drystone.sim.physics import HeightField, PhysicsWorld, RigidBody
 from drystone.sim.stones import StoneGeneratorConfig
@@ -64,6 +65,29 @@ def test_grasps_planned_on_a_wrong_belief_fail_and_are_counted(flat, make_stone)
     missed = pick_for_placement(stone, T_world_believed=wrong, rng=np.random.default_rng(2), **common)
     assert not missed.ok and missed.failed_grasps == 2 and len(missed.failures) == 2
     assert missed.reason == "2 grasps failed in 2 plans"
+
+
+def test_a_placement_is_graspable_from_above_and_not_through_its_neighbour(flat, make_stone):
+    """`placement_graspable` (what the planner asks of the loop's placements): a stone set beside a
+    placed block can be lowered in from above; arriving sideways through the block it cannot, and
+    then `pick_for_placement` finds no plan for the same reason, wherever the stone lies."""
+    scene, ground = flat
+    stone = make_stone("stored", extents_m=(0.5, 0.35, 0.25))
+    block = make_stone("block", extents_m=(1.2, 0.8, 0.6))
+    parts = (stone.low_vertices,)
+    with PhysicsWorld(scene.ground_vertices, scene.ground_faces) as world:
+        T_target = _resting(world, stone, parts, (0.0, 0.0))
+        T_stored = _resting(world, stone, parts, (1.5, 1.5))
+    beside = Scene(ground_vertices=scene.ground_vertices, ground_faces=scene.ground_faces,
+                   placed=(PlacedStone(stone=block, T_world_stone=make_transform(rotation_about_axis([0.0, 0.0, 1.0], np.pi / 2),
+                                                                           [0.7, 0.0, 0.3])),))
+    up, through_block = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    assert placement_graspable(stone, T_target, up, beside, rng=np.random.default_rng(3))
+    assert not placement_graspable(stone, T_target, through_block, beside, rng=np.random.default_rng(3))
+    blocked = pick_for_placement(stone, T_world_believed=T_stored, T_world_true=T_stored, T_world_target=T_target,
+                                 n_place=through_block, scene=beside, ground=ground, convex_parts=lambda _stone: parts,
+                                 rng=np.random.default_rng(3))
+    assert not blocked.ok and "no collision-free, force-closed, reachable grasp at the target" in blocked.reason
 
 
 def test_a_stone_the_map_does_not_find_stays_on_the_site():

@@ -236,3 +236,33 @@ def test_the_whole_wall_is_not_settled_when_that_is_turned_off(tmp_path, make_st
         loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
         assert not loop.settle_wall()
         assert [r.status for r in database.placements(build_id)] == ["refined"]
+
+
+@pytest.mark.parametrize("grasp_planning, graspable_plans", [(True, True), (True, False), (False, True)])
+def test_the_planner_asks_the_loops_gripper_for_a_grasp_at_each_target(tmp_path, make_stone, monkeypatch,
+                                                                       grasp_planning, graspable_plans):
+    """With grasp planning (and BuildConfig.graspable_plans) the planner is given the loop's own
+    grasp check on the twin's wall: a stone beside the big block can be lowered in from above,
+    not pushed in sideways through the block. Without either, it is given none."""
+    import drystone.construction.loop as loop_module
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+
+    big = make_stone("b1-000", extents_m=(1.2, 0.6, 0.2))
+    small = make_stone("b1-001", extents_m=(0.3, 0.25, 0.2))
+    config = BuildConfig(**{**TINY, "grasp_planning": grasp_planning, "graspable_plans": graspable_plans})
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [(big, _at(1.0, 0.1))], config)
+        database.commit_step(build_id, new_stones=[(small, "test")], placements=[], statuses=[], state={})
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        given = []
+        monkeypatch.setattr(loop_module, "plan", lambda scene, wall, inventory, *, graspable, **_: given.append(graspable) or
+                            (_ for _ in ()).throw(RuntimeError("planned")))
+        with pytest.raises(RuntimeError, match="planned"):
+            loop.plan(loop.inventory())
+    if not (grasp_planning and graspable_plans):
+        assert given == [None]
+        return
+    beside = _at(0.0, 0.1)  # 0.25 m from the big block, on the ground as it is
+    assert given[0](small, beside, np.array([0.0, 0.0, 1.0]))
+    assert not given[0](small, beside, np.array([1.0, 0.0, 0.0]))  # it would come in through the block

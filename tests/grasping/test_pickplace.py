@@ -11,7 +11,7 @@ import trimesh
 
 from drystone.geometry.transforms import make_transform, rotation_about_axis
 from drystone.grasping.grasp import GraspConfig
-from drystone.grasping.pickplace import PickPlaceConfig, plan_pick_and_place
+from drystone.grasping.pickplace import PickPlaceConfig, placement_grasps, plan_pick_and_place
 from drystone.planning.scene import Scene
 from drystone.stones.digitize import stone_from_mesh
 
@@ -78,6 +78,16 @@ def test_a_placement_motion_into_a_wall_has_no_plan(box_stone, pit_scene):
     plan = plan_pick_and_place(box_stone, current, TARGET, sideways, pit_scene, rng=np.random.default_rng(3),
                                config=FAST, T_world_base=BASE)
     assert not plan.ok and plan.place_grasps == 0 and "placement motion" in plan.reason
+
+
+def test_the_target_end_alone_finds_grasps_from_above_into_the_pit_and_none_from_the_side(box_stone, pit_scene):
+    """`placement_grasps`: what the planner asks before it returns a placement, whatever the pick."""
+    grasps = placement_grasps(box_stone, TARGET, [0.0, 0.0, 1.0], pit_scene, rng=np.random.default_rng(4), config=FAST,
+                              T_world_base=BASE)
+    assert grasps and all(g.T_world_ee[2, 2] > 0.9 for g in grasps)  # from above: nothing else fits in the pit
+    assert len(grasps) <= FAST.place_candidates
+    assert placement_grasps(box_stone, TARGET, [1.0, 0.0, 0.0], pit_scene, rng=np.random.default_rng(4), config=FAST,
+                            T_world_base=BASE) == []
 
 
 def test_a_flat_slab_lying_upside_down_is_tipped_over_onto_its_other_side():

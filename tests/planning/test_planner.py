@@ -127,3 +127,41 @@ def test_after_a_fragile_round_the_best_unchecked_survivors_are_checked_in_one_b
     assert checked[1] == min(5, pooled.counts["placeable"] - checked[0]) > 1  # more than the one new choice
     alone, checked_alone = run(0)
     assert sum(checked_alone) == alone.counts["release-checked"] < pooled.counts["release-checked"]
+
+
+def test_placements_without_a_grasp_at_the_target_are_rejected_and_the_subset_solved_again(planned):
+    """``graspable`` (stage 6): a chosen placement it turns down is excluded, the subset is solved
+    again without it, its seed keeps the reason "no grasp", and every placement returned was
+    accepted with the approach direction it is returned with."""
+    stones, plain = planned
+    wall = wall_from_design(WallDesign(name="low", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    ungraspable = plain.placements[0].stone_id
+    asked = []
+
+    def graspable(stone, T_world_stone, n_place):
+        asked.append((stone.id, T_world_stone, n_place))
+        return stone.id != ungraspable
+
+    result = plan(scene, wall, stones, config=PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300)),
+                  executor=LocalExecutor(1), graspable=graspable)
+    assert result.ok and ungraspable not in [p.stone_id for p in result.placements]
+    turned_down = result.rejected("no grasp")
+    assert len(turned_down) == result.counts["no grasp"] == sum(stone_id == ungraspable for stone_id, _, _ in asked) >= 1
+    assert np.all(result.seed_stone[turned_down] == [s.id for s in stones].index(ungraspable))
+    for placement in result.placements:
+        assert any(stone_id == placement.stone_id and np.array_equal(T, placement.T_world_stone)
+                   and np.array_equal(n, placement.n_place) for stone_id, T, n in asked)
+    assert result.timings_s["grasps"] > 0
+
+
+def test_a_planner_whose_every_choice_has_no_grasp_says_so(planned):
+    stones, _ = planned
+    wall = wall_from_design(WallDesign(name="low", path_xy_m=((0.0, 0.0), (4.0, 0.0)), height_m=1.0, mean_thickness_m=1.0,
+                                       rake_deg=(0.0, 0.0)))
+    scene = Scene.flat_ground((-2.0, -3.0), (6.0, 3.0))
+    config = PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300))
+    result = plan(scene, wall, stones, config=config, executor=LocalExecutor(1), graspable=lambda *_: False)
+    assert not result.ok and result.placements == () and "no grasp at the target" in result.reason
+    assert result.counts["no grasp"] >= 1 and len(result.rejected("chosen")) == 0

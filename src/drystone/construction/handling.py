@@ -33,7 +33,7 @@ from drystone.errors import EmptyInputError, InputError
 from drystone.geometry.transforms import invert_transform
 from drystone.grasping.grasp import plan_segment_grasps
 from drystone.grasping.gripper import HeapConfig, load_heap_config
-from drystone.grasping.pickplace import PickPlaceConfig, plan_pick_and_place
+from drystone.grasping.pickplace import PickPlaceConfig, placement_grasps, plan_pick_and_place
 from drystone.sim.grasp_sim import GraspSimConfig, SimGripper, simulate_grasp
 from drystone.sim.physics import HeightField, RigidBody
 
@@ -137,6 +137,18 @@ def pick_from_site(segment_world: np.ndarray, obstacles_world: np.ndarray, body_
     return HandlingResult(ok=False, reason=f"{len(failures)} grasps failed in {config.attempts} plans",
                           failed_grasps=len(failures),
                           failures=tuple(failures), plans=config.attempts, planning_time_s=planning)
+
+
+def placement_graspable(stone, T_world_target: np.ndarray, n_place: np.ndarray, scene, *, rng: np.random.Generator,
+                        T_world_base: np.ndarray | None = None, heap: HeapConfig | None = None,
+                        pickplace: PickPlaceConfig = PickPlaceConfig()) -> bool:
+    """Whether the gripper can place ``stone`` at ``T_world_target`` arriving along -``n_place``
+    in ``scene``: the target end of `pick_for_placement`'s plan, with the same gripper and settings
+    (`drystone.grasping.pickplace.placement_grasps`). The planner asks it of its chosen placements
+    (`drystone.planning.planner.plan`'s ``graspable``), so that it returns none that would be
+    skipped here for want of a grasp at the target."""
+    return bool(placement_grasps(stone, T_world_target, n_place, scene, rng=rng, heap=_heap(heap), config=pickplace,
+                                 T_world_base=T_world_base))
 
 
 def pick_for_placement(stone, *, T_world_believed: np.ndarray, T_world_true: np.ndarray, T_world_target: np.ndarray,

@@ -46,6 +46,7 @@ from drystone.construction.handling import (
     HandlingConfig,
     HandlingResult,
     pick_for_placement,
+    placement_graspable,
 )
 from drystone.construction.refinement import (
     RefinementConfig,
@@ -172,6 +173,11 @@ class BuildConfig:
     """Plan every pick's grasps and execute them in MuJoCo (`drystone.construction.handling`): at
     the site on the stone's map segment, and from the stock area into the wall with pick and place
     (reorientation when needed). Off: the stand-in grasp, which always holds (faster, for tests)."""
+    graspable_plans: bool = True
+    """With grasp_planning: the planner returns only placements with a grasp at the target
+    (`drystone.construction.handling.placement_graspable`; the planner's stage 6); the others are
+    excluded and the subset solved again. Off, such a placement is chosen and then skipped
+    here: in the freestanding build, 46 of the first 169 planned placements."""
     finding: str = "perception"
     """How a site stone's map segment is found for its grasp (`drystone.construction.finding`):
     "perception" (the learned camera masks fused into a 3D instance map) or "truth" (the site
@@ -519,8 +525,13 @@ class _Loop:
         config = self.planner_config
         if spots := self.fall_spots():
             config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, confirm_at=spots))
-        result = plan(self.twin_scene(), self.wall, inventory, config=config, parts=self.parts,
-                      executor=self.executor, progress=stage)
+        scene = self.twin_scene()
+        graspable = None
+        if self.handling is not None and self.config.graspable_plans:
+            rng = np.random.default_rng([self.config.seed, iteration, 6])
+            graspable = partial(placement_graspable, scene=scene, rng=rng)
+        result = plan(scene, self.wall, inventory, config=config, parts=self.parts, executor=self.executor,
+                      progress=stage, graspable=graspable)
         step = self.step
         records = [PlacementRecord(step=step + k, iteration=iteration, stone_id=p.stone_id, status="planned",
                                    T_planned=p.T_world_stone, fitness=p.fitness, n_place=p.n_place)

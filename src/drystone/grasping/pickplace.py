@@ -297,15 +297,7 @@ def plan_pick_and_place(stone, T_world_current: np.ndarray, T_world_target: np.n
     """
     start = time.perf_counter()
     T_current = check_transform(T_world_current, name="T_world_current").copy()
-    T_target = check_transform(T_world_target, name="T_world_target").copy()
-    n_place = np.asarray(n_place, dtype=float).reshape(-1)
-    if n_place.shape != (3,) or not np.all(np.isfinite(n_place)) or not np.linalg.norm(n_place) > 0:
-        raise InputError(f"n_place must be a finite non-zero (3,) vector, got {n_place!r}")
-    n_place = n_place / np.linalg.norm(n_place)
-    for name in ("ground_vertices", "ground_faces", "placed"):
-        if not hasattr(scene, name):
-            raise InputError(f"scene must have {name!r} (a drystone.planning.scene.Scene), got {type(scene).__name__}")
-
+    T_target, n_place = _target_inputs(T_world_target, n_place, scene)
     planner = _Planner(stone, scene, rng, heap, config, T_world_base, obstacles_current)
     place = planner.place_grasps(T_target, n_place)
 
@@ -327,6 +319,30 @@ def plan_pick_and_place(stone, T_world_current: np.ndarray, T_world_target: np.n
         return done(ok=False, reason="no direct grasp valid at both ends, and no reorientation led to one "
                                      f"({planner.diagnostics})")
     return done(ok=True, reason="", legs=(reorientation.leg, final), reorientation=reorientation)
+
+
+def placement_grasps(stone, T_world_target: np.ndarray, n_place: np.ndarray, scene, *, rng: np.random.Generator,
+                     heap: HeapConfig = _HEAP, config: PickPlaceConfig = PickPlaceConfig(),
+                     T_world_base: np.ndarray | None = None) -> list[Grasp]:
+    """The grasps that can place ``stone`` at ``T_world_target`` (4, 4) arriving along -``n_place``
+    (3,) in ``scene``: force-closed, reachable and collision-free there and along the placement
+    motion, best first, at most ``config.place_candidates``. The first step of
+    `plan_pick_and_place`, without the pick end: when this is empty the placement cannot be
+    executed, wherever the stone lies (a reorientation changes the pick, not the place)."""
+    T_target, n_place = _target_inputs(T_world_target, n_place, scene)
+    return _Planner(stone, scene, rng, heap, config, T_world_base, None).place_grasps(T_target, n_place)
+
+
+def _target_inputs(T_world_target: np.ndarray, n_place: np.ndarray, scene) -> tuple[np.ndarray, np.ndarray]:
+    """The checked target pose and unit approach direction; the scene checked for what planning reads."""
+    T_target = check_transform(T_world_target, name="T_world_target").copy()
+    n_place = np.asarray(n_place, dtype=float).reshape(-1)
+    if n_place.shape != (3,) or not np.all(np.isfinite(n_place)) or not np.linalg.norm(n_place) > 0:
+        raise InputError(f"n_place must be a finite non-zero (3,) vector, got {n_place!r}")
+    for name in ("ground_vertices", "ground_faces", "placed"):
+        if not hasattr(scene, name):
+            raise InputError(f"scene must have {name!r} (a drystone.planning.scene.Scene), got {type(scene).__name__}")
+    return T_target, n_place / np.linalg.norm(n_place)
 
 
 class _Planner:
@@ -652,5 +668,5 @@ def _default_parts(stone) -> tuple[np.ndarray, ...]:
     return convex_parts(stone.low_vertices, stone.low_faces)
 
 
-__all__ = ["PickPlaceConfig", "PickPlaceLeg", "PickPlacePlan", "Reorientation", "plan_pick_and_place",
+__all__ = ["PickPlaceConfig", "PickPlaceLeg", "PickPlacePlan", "Reorientation", "placement_grasps", "plan_pick_and_place",
            "scene_obstacle_points", "stone_grasp_target"]

@@ -13,7 +13,15 @@ Stages, each timed, each rejected candidate keeping the stage and the reason tha
    the paper): each chosen placement is released a few times under sampled execution error
    (`drystone.planning.physics_check.release_check`); the fragile ones are excluded and the
    subset solved again (PlannerConfig.robustness; timed with the subset);
-5. the approach direction n_place of each chosen placement.
+5. the approach direction n_place of each chosen placement (paper, "Pick and place"); one with
+   none is excluded and the subset solved again;
+6. when the caller gives ``graspable`` (not in the paper): a grasp at the target along n_place,
+   so that every placement returned can be executed. The construction loop checks with its
+   gripper (`drystone.construction.handling.placement_graspable`); in the freestanding build,
+   before this check, 46 of 169 planned placements had no grasp at the target and were skipped
+   after planning. One without a grasp is excluded and the subset solved again.
+
+Stages 4-6 run in rounds on the newly chosen placements (`_Rounds`).
 
 Independent work (registration batches, physics drops) runs on an executor
 (:mod:`drystone.planning.executor`): local processes by default.
@@ -47,15 +55,17 @@ from drystone.planning.wall import WallTarget
 from drystone.sim.physics import PhysicsConfig
 from drystone.stones.record import Stone
 
-STAGES = ("seeding", "registration and physics", "classification", "subset", "approach")
+STAGES = ("seeding", "registration and physics", "classification", "subset", "approach", "grasps")
 """The planner's stages, in order (PlanResult.timings_s keys)."""
 
-REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile")
+REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile",
+              "no grasp")
 """Why a seed did not become a placement (PlanResult.rejection, by code): 0 it did; not among
 the n_top best registrations by RMSE; still penetrating a rigid object after registration; moved
 or turned past the physics thresholds; classified not placeable; incompatible with a fitter
 chosen candidate (subset selection); no free approach direction; chosen, but it failed too many
-releases under sampled execution error (the robustness check, PlannerConfig.robustness)."""
+releases under sampled execution error (the robustness check, PlannerConfig.robustness);
+chosen, but ``graspable`` found no grasp at its target."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,7 +148,7 @@ class PlanResult:
     """Wall-clock seconds per stage (STAGES)."""
     counts: dict[str, int]
     """Candidates at each stage: seeds, physics-checked, survived, placeable, release-checked (by the
-    robustness check), fragile (rejected by it), chosen."""
+    robustness check), fragile (rejected by it), no grasp (rejected by ``graspable``), chosen."""
     stone_ids: tuple[str, ...]
     """The inventory's stone ids, indexed by ``seed_stone``."""
     seed_stone: np.ndarray
@@ -177,6 +187,7 @@ def plan(
     parts: ConvexPartsCache | None = None,
     executor: Executor | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    graspable: Callable[[Stone, np.ndarray, np.ndarray], bool] | None = None,
 ) -> PlanResult:
     """One planner iteration (module docstring).
 
@@ -189,6 +200,9 @@ def plan(
         parts: convex decompositions (pass a `ConvexPartsCache` with a directory to keep them).
         executor: where registration and physics run (default: local processes, all cores).
         progress: called with (stage, done, total).
+        graspable: ``graspable(stone, T_world_stone (4, 4), n_place (3,)) -> bool``: whether the
+            robot can place ``stone`` at that pose arriving along -n_place (stage 6); called in
+            the main process, in a fixed order. None: not checked.
     """
     inventory = list(inventory)
     if not inventory:
@@ -205,7 +219,7 @@ def plan(
     count = len(seeds)
     rejection = np.full(count, REJECTIONS.index("not in top n_top"), dtype=np.int8)
     counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "release-checked": 0, "fragile": 0,
-              "chosen": 0}
+              "no grasp": 0, "chosen": 0}
 
     candidates: dict[str, np.ndarray] = {}
 
@@ -263,85 +277,134 @@ def plan(
         candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset,
                             executor=executor), len(keep))
     subset = select_subset(fitness, conflicts, config=config.subset)
-    fragile = np.zeros(len(keep), dtype=bool)
-    if config.robustness.releases:
-        subset, fragile = _robust_subset(subset, fitness, conflicts, keep, checked, scene, inventory, parts, executor, config)
-        counts["release-checked"] = int(fragile.sum()) + int(subset.checked)
-        counts["fragile"] = int(fragile.sum())
-    chosen = keep[subset.chosen]
+    rounds = _Rounds(fitness, keep, checked, scene, inventory, parts, executor, config, graspable, timings)
+    subset = rounds.run(subset, conflicts)
     rejection[checked.seed_index[keep]] = REJECTIONS.index("conflict")
-    rejection[checked.seed_index[keep[fragile]]] = REJECTIONS.index("fragile")
-    timings["subset"] = time.perf_counter() - start
-    if len(chosen) == 0:
-        return result((), "every chosen placement failed the robustness check", subset.method, subset.gap)
+    failed = rounds.verdict < 0
+    rejection[checked.seed_index[keep[failed]]] = -rounds.verdict[failed]
+    counts["release-checked"] = rounds.release_checked
+    counts["fragile"] = int((rounds.verdict == -REJECTIONS.index("fragile")).sum())
+    counts["no grasp"] = int((rounds.verdict == -REJECTIONS.index("no grasp")).sum())
+    timings["subset"] = time.perf_counter() - start - timings["approach"] - timings["grasps"]
 
-    start = time.perf_counter()
-    chosen_stones = [inventory[int(i)] for i in checked.stone_index[chosen]]
-    approaches = approach_directions(scene, chosen_stones, checked.T_world_stone[chosen], config=config.approach)
-    timings["approach"] = time.perf_counter() - start
     placements = []
-    chosen_fitness = fitness[subset.chosen]
-    for k in np.argsort(-chosen_fitness, kind="stable"):
-        seed_index = checked.seed_index[chosen[k]]
-        if not approaches[k].ok:
-            rejection[seed_index] = REJECTIONS.index("no approach")
-            continue
-        rejection[seed_index] = REJECTIONS.index("chosen")
-        placements.append(Placement(stone_id=chosen_stones[k].id, T_world_stone=checked.T_world_stone[chosen[k]].copy(),
-                                    fitness=float(chosen_fitness[k]), n_place=approaches[k].n_place,
-                                    rmse_m=float(checked.rmse_m[chosen[k]]),
-                                    probability=float(probability[placeable][subset.chosen[k]])))
+    for k in subset.chosen[np.argsort(-fitness[subset.chosen], kind="stable")]:
+        candidate = keep[k]
+        rejection[checked.seed_index[candidate]] = REJECTIONS.index("chosen")
+        placements.append(Placement(stone_id=inventory[int(checked.stone_index[candidate])].id,
+                                    T_world_stone=checked.T_world_stone[candidate].copy(), fitness=float(fitness[k]),
+                                    n_place=rounds.n_place[k].copy(), rmse_m=float(checked.rmse_m[candidate]),
+                                    probability=float(probability[placeable][k])))
     counts["chosen"] = len(placements)
-    return result(tuple(placements), "no chosen placement has a free approach direction", subset.method, subset.gap)
+    return result(tuple(placements), rounds.reason(), subset.method, subset.gap)
 
 
 @dataclass(frozen=True)
-class _RobustSubset:
-    """The last subset solved in the robustness rounds, only its robust placements."""
+class _CheckedSubset:
+    """The last subset solved in the rounds, only its placements that passed every check."""
 
     chosen: np.ndarray
     method: str
     gap: float
-    checked: int
-    """Release-checked placements that passed."""
 
 
-def _robust_subset(subset, fitness: np.ndarray, conflicts: ConflictGraph, keep: np.ndarray, checked, scene: Scene,
-                   inventory: list[Stone], parts: ConvexPartsCache, executor: Executor,
-                   config: PlannerConfig) -> tuple[_RobustSubset, np.ndarray]:
-    """The robustness rounds (PlannerConfig.robustness): check the newly chosen placements of the
-    subset, exclude the fragile ones (fitness 0: never chosen) and solve again. Returns the final
-    subset (fragile placements of the last round dropped) and the (len(keep),) fragile mask."""
-    robust = config.robustness
-    world = release_world(scene, parts, physics=config.physics, config=robust)
-    rng = np.random.default_rng([config.seed, 5])
-    verdict = np.zeros(len(keep), dtype=np.int8)  # 0 unchecked, 1 robust, -1 fragile
-    weights = fitness.copy()
-    subset_config = config.subset
-    for round_ in range(robust.rounds):
-        new = subset.chosen[verdict[subset.chosen] == 0]
+class _Rounds:
+    """The checks of the chosen placements, in rounds (stages 4-6 of the module docstring).
+
+    Each round checks the newly chosen placements: the robustness check (PlannerConfig.robustness,
+    in one batch on the executor), then, for those that pass, an approach direction and, when the
+    planner was given ``graspable``, a grasp at the target along it. Placements that fail a check
+    are excluded (fitness 0: never chosen again) and the subset is solved again, up to
+    ``robustness.rounds`` solves; those that fail in the last round are dropped without another
+    solve. ``verdict`` per kept candidate: 0 unchecked (or only release-checked), 1 passed, and
+    minus the index into REJECTIONS of the check it failed."""
+
+    def __init__(self, fitness, keep, checked, scene, inventory, parts, executor, config: PlannerConfig,
+                 graspable, timings: dict[str, float]) -> None:
+        self.keep, self.checked, self.scene, self.inventory = keep, checked, scene, inventory
+        self.parts, self.executor, self.config, self.graspable, self.timings = parts, executor, config, graspable, timings
+        self.weights = fitness.copy()
+        self.verdict = np.zeros(len(keep), dtype=np.int8)
+        self.robust = np.zeros(len(keep), dtype=bool) if config.robustness.releases else np.ones(len(keep), dtype=bool)
+        self.n_place = np.full((len(keep), 3), np.nan)
+        self.release_checked = 0
+
+    def run(self, subset, conflicts: ConflictGraph) -> _CheckedSubset:
+        robust = self.config.robustness
+        world = release_world(self.scene, self.parts, physics=self.config.physics, config=robust) if robust.releases else None
+        rng = np.random.default_rng([self.config.seed, 5])
+        subset_config = self.config.subset
+        try:
+            for round_ in range(robust.rounds):
+                if world is not None:
+                    self.release(subset, round_, world, rng)
+                self.execute(subset.chosen[self.robust[subset.chosen] & (self.verdict[subset.chosen] == 0)])
+                if not (self.verdict[subset.chosen] < 0).any() or round_ == robust.rounds - 1:
+                    break
+                self.weights[self.verdict < 0] = 0.0
+                if not subset.optimal:
+                    # HiGHS ran out of its budget on this program; the next differs by a few weights and
+                    # would too (12 rounds x 5 s on the planner benchmark): the heuristic alone.
+                    subset_config = replace(self.config.subset, max_exact_candidates=0)
+                subset = select_subset(self.weights, conflicts, config=subset_config)
+        finally:
+            if world is not None:
+                world.close()
+        return _CheckedSubset(chosen=subset.chosen[self.verdict[subset.chosen] == 1], method=subset.method, gap=subset.gap)
+
+    def release(self, subset, round_: int, world, rng: np.random.Generator) -> None:
+        """The robustness check of the newly chosen placements and, after a round with failures,
+        of the best unchecked survivors with them (RobustnessConfig.pool)."""
+        robust = self.config.robustness
+        new = subset.chosen[~self.robust[subset.chosen] & (self.verdict[subset.chosen] == 0)]
         if round_ > 0 and len(new) < robust.pool:
-            # after a round with fragile choices, check the best unchecked survivors with them
-            unchecked = np.flatnonzero((verdict == 0) & (weights > 0))
+            unchecked = np.flatnonzero(~self.robust & (self.verdict == 0) & (self.weights > 0))
             unchecked = unchecked[~np.isin(unchecked, new)]
-            best = unchecked[np.argsort(-weights[unchecked], kind="stable")][:robust.pool - len(new)]
+            best = unchecked[np.argsort(-self.weights[unchecked], kind="stable")][:robust.pool - len(new)]
             new = np.concatenate([new, best])
-        if len(new):
-            failures = release_check(world, scene, inventory, checked.stone_index[keep[new]], checked.T_world_stone[keep[new]],
-                                     parts, rng=rng, config=robust, executor=executor)
-            verdict[new] = np.where(failures > robust.max_failures, -1, 1)
-        if not (verdict[subset.chosen] == -1).any() or round_ == robust.rounds - 1:
-            break
-        weights[verdict == -1] = 0.0
-        if not subset.optimal:
-            # HiGHS ran out of its budget on this program; the next differs by a few weights and
-            # would too (12 rounds x 5 s on the planner benchmark): the heuristic alone.
-            subset_config = replace(config.subset, max_exact_candidates=0)
-        subset = select_subset(weights, conflicts, config=subset_config)
-    world.close()
-    chosen = subset.chosen[verdict[subset.chosen] == 1]
-    return (_RobustSubset(chosen=chosen, method=subset.method, gap=subset.gap, checked=int((verdict == 1).sum())),
-            verdict == -1)
+        if not len(new):
+            return
+        candidates = self.keep[new]
+        failures = release_check(world, self.scene, self.inventory, self.checked.stone_index[candidates],
+                                 self.checked.T_world_stone[candidates], self.parts, rng=rng, config=robust,
+                                 executor=self.executor)
+        fragile = failures > robust.max_failures
+        self.verdict[new[fragile]] = -REJECTIONS.index("fragile")
+        self.robust[new[~fragile]] = True
+        self.release_checked += len(new)
+
+    def execute(self, new: np.ndarray) -> None:
+        """The approach direction and, with ``graspable``, a grasp at the target of each of ``new``."""
+        if not len(new):
+            return
+        candidates = self.keep[new]
+        stones = [self.inventory[int(i)] for i in self.checked.stone_index[candidates]]
+        start = time.perf_counter()
+        approaches = approach_directions(self.scene, stones, self.checked.T_world_stone[candidates],
+                                         config=self.config.approach)
+        self.timings["approach"] += time.perf_counter() - start
+        for k, stone, candidate, approach in zip(new, stones, candidates, approaches):
+            if not approach.ok:
+                self.verdict[k] = -REJECTIONS.index("no approach")
+                continue
+            self.n_place[k] = approach.n_place
+            self.verdict[k] = 1 if self.grasp_at_target(stone, self.checked.T_world_stone[candidate], approach.n_place) \
+                else -REJECTIONS.index("no grasp")
+
+    def grasp_at_target(self, stone: Stone, T_world_stone: np.ndarray, n_place: np.ndarray) -> bool:
+        if self.graspable is None:
+            return True
+        start = time.perf_counter()
+        found = bool(self.graspable(stone, T_world_stone.copy(), n_place.copy()))
+        self.timings["grasps"] += time.perf_counter() - start
+        return found
+
+    def reason(self) -> str:
+        """Why no placement came through the checks (when none did)."""
+        failed = [name for name in ("fragile", "no approach", "no grasp") if (self.verdict == -REJECTIONS.index(name)).any()]
+        explained = {"fragile": "failed the robustness check", "no approach": "had no free approach direction",
+                     "no grasp": "had no grasp at the target"}
+        return "every chosen placement " + (" or ".join(explained[name] for name in failed) or "was dropped")
 
 
 def _quaternion(R: np.ndarray) -> list[float]:

@@ -30,7 +30,8 @@ from drystone.geometry.transforms import pose_error
 PLACEMENT_STATUSES = ("planned", "placed", "refined", "removed")
 """A placement's life (mirrors `drystone.twin.records.PLACEMENT_STATUSES`)."""
 
-REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile")
+REJECTIONS = ("chosen", "not in top n_top", "penetrating", "physics", "classifier", "conflict", "no approach", "fragile",
+              "no grasp")
 """Why a candidate did not become a placement (mirrors `drystone.planning.planner.REJECTIONS`)."""
 
 REJECTION_STAGE: Mapping[str, str] = {
@@ -42,6 +43,7 @@ REJECTION_STAGE: Mapping[str, str] = {
     "conflict": "subset",
     "no approach": "approach",
     "fragile": "subset",
+    "no grasp": "grasps",
 }
 """The planner stage (`drystone.planning.planner.STAGES`) at which each rejection happens."""
 
@@ -62,6 +64,7 @@ REJECTION_COLOURS: Mapping[str, tuple[int, int, int]] = {
     "conflict": (60, 140, 230),
     "no approach": (230, 60, 150),
     "fragile": (120, 60, 30),
+    "no grasp": (20, 170, 170),
 }
 """RGB of a candidate by the reason it was (not) chosen."""
 
