@@ -8,7 +8,7 @@ from drystone.errors import InputError
 from drystone.geometry.distance_field import distance_field_from_mesh
 from drystone.geometry.transforms import make_transform, pose_error
 from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
-from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
+from drystone.sim.lidar import LidarScene, SiteLidarConfig, scan_region, sensor_positions
 
 
 def _ground(size=4.0):
@@ -30,6 +30,26 @@ def test_scan_points_lie_on_the_surfaces_they_hit_within_the_range_noise():
     assert np.abs(scan.points[~on_box][:, 2]).max() < 0.06
     # Nothing is seen under the box: its bottom face touches the ground.
     assert scan.points[on_box][:, 2].min() > -0.05
+
+
+def test_a_scene_scanned_twice_gives_what_two_fresh_scans_give():
+    """`LidarScene`: the loop maps several stones of one wall with one built scene; each scan is the
+    one `scan_region` would have made of it."""
+    box = trimesh.creation.box(extents=(0.6, 0.4, 0.3))
+    box.apply_translation([0.0, 0.0, 0.15])
+    other = trimesh.creation.box(extents=(0.3, 0.3, 0.3))
+    other.apply_translation([1.5, 0.0, 0.15])
+    meshes = [_ground(), (box.vertices, box.faces), (other.vertices, other.faces)]
+    config = SiteLidarConfig(rays_per_sensor=2000)
+    scene = LidarScene(meshes)
+    for centre in ([0.0, 0.0, 0.15], [1.5, 0.0, 0.15]):
+        sensors = sensor_positions(np.array(centre), across=np.array([0.0, 1.0, 0.0]), config=config)
+        reused = scene.scan(sensors, np.array(centre), 0.5, rng=np.random.default_rng(3), config=config)
+        fresh = scan_region(meshes, sensors, np.array(centre), 0.5, rng=np.random.default_rng(3), config=config)
+        np.testing.assert_array_equal(reused.points, fresh.points)
+        np.testing.assert_array_equal(reused.mesh_index, fresh.mesh_index)
+    with pytest.raises(InputError):
+        LidarScene([])
 
 
 def test_sensors_need_a_horizontal_direction():

@@ -84,7 +84,7 @@ from drystone.planning.wall import (
     wall_from_design,
 )
 from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
-from drystone.sim.lidar import SiteLidarConfig, scan_region, sensor_positions
+from drystone.sim.lidar import LidarScene, SiteLidarConfig, sensor_positions
 from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody, SettleResult
 from drystone.sim.stones import StoneGeneratorConfig
 from drystone.stones.record import Stone
@@ -710,17 +710,20 @@ class _Loop:
         poses; ICP starts from the executed pose for the stone released at ``released_step`` and
         from the believed pose for the others. Updates ``changed``; returns the details by stone."""
         in_wall_after = {step: r for step, r in changed.items() if r.status in ("placed", "refined")}
-        truth_meshes = [self.ground_mesh] + [(transform_points(r.T_settled, self.stones[r.stone_id].vertices),
-                                              self.stones[r.stone_id].faces) for r in in_wall_after.values()]
+        to_map = [s for s in steps if s in in_wall_after]
+        if not to_map:
+            return {}
+        truth = LidarScene([self.ground_mesh] + [(transform_points(r.T_settled, self.stones[r.stone_id].vertices),
+                                                  self.stones[r.stone_id].faces) for r in in_wall_after.values()])
         detail = {}
-        for step in [s for s in steps if s in in_wall_after]:
+        for step in to_map:
             target = in_wall_after[step]
             target_stone = self.stones[target.stone_id]
             centre = target.T_settled[:3, 3]
             across = self.wall.centre_vertex_normals()[np.argmin(np.linalg.norm(self.wall.centre_vertices - centre, axis=1))]
             sensors = sensor_positions(centre, across=across, config=self.lidar)
             radius = float(np.linalg.norm(target_stone.low_vertices, axis=1).max())
-            scan = scan_region(truth_meshes, sensors, centre, radius + 0.3, rng=rng, config=self.lidar)
+            scan = truth.scan(sensors, centre, radius + 0.3, rng=rng, config=self.lidar)
             known = [PlacedStone(stone=self.stones[r.stone_id], T_world_stone=r.T_believed)
                      for s, r in in_wall_after.items() if s != step]
             approximate = target.T_executed if step == released_step else target.T_believed

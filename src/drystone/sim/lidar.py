@@ -74,50 +74,63 @@ def scan_region(
 ) -> LidarScan:
     """Cast ``config.rays_per_sensor`` rays from each sensor, uniformly over the cone that sees the
     sphere (centre, radius_m), against the world-frame ``meshes`` [(vertices, faces), ...]."""
-    import trimesh
+    return LidarScene(meshes).scan(sensors, centre, radius_m, rng=rng, config=config)
 
-    if not trimesh.ray.has_embree:
-        raise ImportError("the site LiDAR simulation casts rays with Embree, which is missing: pip install embreex")
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    if not meshes:
-        raise InputError("meshes must hold at least one mesh")
-    if not radius_m > 0:
-        raise InputError(f"radius_m must be positive, got {radius_m}")
-    vertices, faces, owner, offset = [], [], [], 0
-    for index, (v, f) in enumerate(meshes):
-        v, f = np.asarray(v, dtype=float), np.asarray(f, dtype=np.int64)
-        vertices.append(v)
-        faces.append(f + offset)
-        owner.append(np.full(len(f), index))
-        offset += len(v)
-    scene = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
-    face_owner = np.concatenate(owner)
-    intersector = RayMeshIntersector(scene)
-    centre = np.asarray(centre, dtype=float)
-    sensors = np.atleast_2d(np.asarray(sensors, dtype=float))
-    origins, directions = [], []
-    for sensor in sensors:
-        axis = centre - sensor
-        distance = float(np.linalg.norm(axis))
-        axis /= distance
-        half_angle = np.arcsin(min(radius_m / distance, 1.0))
-        # Uniform directions in the cone about axis of half-angle half_angle.
-        cos_theta = rng.uniform(np.cos(half_angle), 1.0, size=config.rays_per_sensor)
-        sin_theta = np.sqrt(1.0 - cos_theta**2)
-        phi = rng.uniform(0.0, 2 * np.pi, size=config.rays_per_sensor)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        u = np.cross(axis, helper)
-        u /= np.linalg.norm(u)
-        w = np.cross(axis, u)
-        d = (cos_theta[:, None] * axis + sin_theta[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w))
-        origins.append(np.broadcast_to(sensor, d.shape))
-        directions.append(d)
-    o, d = np.concatenate(origins), np.concatenate(directions)
-    tri, hit, location = intersector.intersects_id(o, d, multiple_hits=False, return_locations=True)
-    ranges = np.einsum("ni,ni->n", location - o[hit], d[hit])
-    keep = ranges <= config.max_range_m
-    tri, hit, ranges = tri[keep], hit[keep], ranges[keep]
-    noisy = ranges + rng.normal(0.0, config.range_noise_m, size=len(ranges))
-    points = o[hit] + noisy[:, None] * d[hit]
-    return LidarScan(points=points, mesh_index=face_owner[tri], sensors=sensors)
+class LidarScene:
+    """World-frame meshes [(vertices, faces), ...] ready to be scanned, for several scans of the
+    same scene: building Embree's hierarchy and the face normals took 5 of the 8 s of a scan
+    of the freestanding build's 83-stone wall, and the loop maps several disturbed stones of one
+    wall in a row. `scan_region` is one scan of a new scene."""
+
+    def __init__(self, meshes: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        import trimesh
+
+        if not trimesh.ray.has_embree:
+            raise ImportError("the site LiDAR simulation casts rays with Embree, which is missing: pip install embreex")
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        if not meshes:
+            raise InputError("meshes must hold at least one mesh")
+        vertices, faces, owner, offset = [], [], [], 0
+        for index, (v, f) in enumerate(meshes):
+            v, f = np.asarray(v, dtype=float), np.asarray(f, dtype=np.int64)
+            vertices.append(v)
+            faces.append(f + offset)
+            owner.append(np.full(len(f), index))
+            offset += len(v)
+        self._face_owner = np.concatenate(owner)
+        self._intersector = RayMeshIntersector(trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False))
+
+    def scan(self, sensors: np.ndarray, centre: np.ndarray, radius_m: float, *, rng: np.random.Generator,
+             config: SiteLidarConfig = SiteLidarConfig()) -> LidarScan:
+        """One scan: `scan_region` of this scene."""
+        if not radius_m > 0:
+            raise InputError(f"radius_m must be positive, got {radius_m}")
+        centre = np.asarray(centre, dtype=float)
+        sensors = np.atleast_2d(np.asarray(sensors, dtype=float))
+        origins, directions = [], []
+        for sensor in sensors:
+            axis = centre - sensor
+            distance = float(np.linalg.norm(axis))
+            axis /= distance
+            half_angle = np.arcsin(min(radius_m / distance, 1.0))
+            # Uniform directions in the cone about axis of half-angle half_angle.
+            cos_theta = rng.uniform(np.cos(half_angle), 1.0, size=config.rays_per_sensor)
+            sin_theta = np.sqrt(1.0 - cos_theta**2)
+            phi = rng.uniform(0.0, 2 * np.pi, size=config.rays_per_sensor)
+            helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            u = np.cross(axis, helper)
+            u /= np.linalg.norm(u)
+            w = np.cross(axis, u)
+            d = (cos_theta[:, None] * axis + sin_theta[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w))
+            origins.append(np.broadcast_to(sensor, d.shape))
+            directions.append(d)
+        o, d = np.concatenate(origins), np.concatenate(directions)
+        tri, hit, location = self._intersector.intersects_id(o, d, multiple_hits=False, return_locations=True)
+        ranges = np.einsum("ni,ni->n", location - o[hit], d[hit])
+        keep = ranges <= config.max_range_m
+        tri, hit, ranges = tri[keep], hit[keep], ranges[keep]
+        noisy = ranges + rng.normal(0.0, config.range_noise_m, size=len(ranges))
+        points = o[hit] + noisy[:, None] * d[hit]
+        return LidarScan(points=points, mesh_index=self._face_owner[tri], sensors=sensors)
