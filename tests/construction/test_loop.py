@@ -266,3 +266,34 @@ def test_the_planner_asks_the_loops_gripper_for_a_grasp_at_each_target(tmp_path,
     beside = _at(0.0, 0.1)  # 0.25 m from the big block, on the ground as it is
     assert given[0](small, beside, np.array([0.0, 0.0, 1.0]))
     assert not given[0](small, beside, np.array([1.0, 0.0, 0.0]))  # it would come in through the block
+
+
+@pytest.mark.parametrize("pick_batch, inventory_max, batches", [
+    (2, 6, [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]]),  # short by one after each failed pick: two at once
+    (1, 6, [[i] for i in range(10)]),
+    (2, 1, [[i] for i in range(10)]),  # no room for a second stone
+])
+def test_a_top_up_picks_at_least_a_batch_where_the_inventory_has_room(tmp_path, monkeypatch, pick_batch, inventory_max,
+                                                                     batches):
+    """BuildConfig.pick_batch: a top-up one stone short still picks two at once (both workers
+    busy), within inventory_max; every pick here fails, so it goes on until the site is empty."""
+    import drystone.construction.loop as loop_module
+    from drystone.construction.loop import _Loop
+    from drystone.planning.physics_check import ConvexPartsCache
+
+    config = BuildConfig(**{**TINY, "inventory_min": 1, "inventory_max": inventory_max, "pick_batch": pick_batch})
+    asked = []
+
+    def store_stones(jobs, *, on_not_picked, **_):
+        asked.append([index for index, _, _ in jobs])
+        for index, _, _ in jobs:
+            on_not_picked(index, {"reason": "no valid grasp on the segment"})
+
+    monkeypatch.setattr(loop_module, "store_stones", store_stones)
+    with Inventory(f"sqlite:///{tmp_path / 'd.db'}") as database:
+        build_id = _wall_of(database, [], config)
+        loop = _Loop(database, build_id, parts=ConvexPartsCache(tmp_path / "convex"), workers=1, progress=None)
+        loop.site_stones = lambda first, last: [(index, None) for index in range(first, last)]  # not generated: not picked
+        loop.top_up(1)
+        assert asked == batches and loop.site_left() == 0
+        assert sorted(e.detail["site_index"] for e in database.events(build_id) if e.kind == "not picked") == list(range(10))

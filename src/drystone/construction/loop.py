@@ -118,6 +118,12 @@ class BuildConfig:
     """Before each planner iteration the inventory is topped up to this many stones (paper: 20 to 40)."""
     inventory_max: int = 40
     """When the planner finds nothing, the inventory is topped up to this many and it plans again."""
+    pick_batch: int = 2
+    """A top-up picks at least this many site stones at once, room in the inventory (inventory_max)
+    allowing: the site's picks run on the build's workers, and a top-up short by one stone (one
+    pick had failed) left one of two idle. In the freestanding build, four one-stone top-ups in a
+    row took 75 s before one stone was stored. A fixed number, not the worker count, so that a
+    build's stones do not depend on the machine."""
     seed: int = 0
     planner_seeds: int = 20_000
     """n of the seeding step (paper ~2x10^4)."""
@@ -208,8 +214,9 @@ class BuildConfig:
             raise InputError("planner_passes must be 1 or 2, planner_seeds and planner_top >= 1")
         if self.finding not in FINDINGS:
             raise InputError(f"finding must be one of {FINDINGS}, got {self.finding!r}")
-        if self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1:
-            raise InputError("max_attempts_per_stone, max_iterations, release_attempts and grasp_attempts must be >= 1")
+        if (self.max_attempts_per_stone < 1 or self.max_iterations < 1 or self.release_attempts < 1 or self.grasp_attempts < 1
+                or self.pick_batch < 1):
+            raise InputError("max_attempts_per_stone, max_iterations, release_attempts, grasp_attempts and pick_batch must be >= 1")
         if not (np.isfinite(self.whole_wall_settle_time_s) and self.whole_wall_settle_time_s > 0):
             raise InputError(f"whole_wall_settle_time_s must be positive, got {self.whole_wall_settle_time_s}")
         if self.max_take_outs < 0 or self.take_out_candidates < 1:
@@ -473,7 +480,9 @@ class _Loop:
         wanted = len(self.inventory()) + count
         while len(self.inventory()) < wanted and self.site_left() > 0:
             first = self.site_taken()
-            last = min(first + wanted - len(self.inventory()), self.site_size())
+            short = wanted - len(self.inventory())
+            batch = max(short, min(self.config.pick_batch, self.config.inventory_max - len(self.inventory())))
+            last = min(first + batch, self.site_size())
             jobs = [(index, f"{self.id_prefix}{index:03d}", site_stone) for index, site_stone in self.site_stones(first, last)]
             self.report("inventory", picking=len(jobs), inventory=len(self.inventory()))
             store_stones(jobs, wall=self.wall, ground=self.ground, ground_mesh=self.ground_mesh, seed=self.config.seed,
