@@ -30,6 +30,7 @@ def main() -> None:
     parser.add_argument("--hulls", action="store_true", help="use each stone's hull, not coacd parts")
     parser.add_argument("--max-hull-vertices", type=int, default=None)
     parser.add_argument("--timestep", type=float, default=None)
+    parser.add_argument("--noslip-iterations", type=int, default=None, help="PhysicsConfig.noslip_iterations (default: its default)")
     parser.add_argument("--cores", type=int, default=1)
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
@@ -93,7 +94,8 @@ def main() -> None:
     ground = HeightField(heights_m=np.zeros(tuple(cells)), origin_xy_m=tuple(lower), cell_m=0.5)
 
     config = PhysicsConfig(max_hull_vertices=args.max_hull_vertices,
-                           **({"timestep_s": args.timestep} if args.timestep else {}))
+                           **({"timestep_s": args.timestep} if args.timestep else {}),
+                           **({"noslip_iterations": args.noslip_iterations} if args.noslip_iterations is not None else {}))
     rng = np.random.default_rng(args.seed)
     candidates = []
     shapes = list(zip(stones[args.static:], bodies[args.static:]))

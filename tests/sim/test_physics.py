@@ -101,6 +101,30 @@ def test_box_on_a_slope_slides_only_beyond_atan_mu(slope_deg, survives):
         assert moved[0] < 0 and moved[2] < 0 and abs(moved[1]) < 0.5 * abs(moved[0])
 
 
+@pytest.mark.parametrize(("noslip_iterations", "creeps"), [(10, False), (0, True)])
+def test_a_stack_on_a_gentle_slope_stays_put_for_ten_seconds(noslip_iterations, creeps):
+    """Static friction holds a stack of three boxes on a 15 degree slope (atan 0.6 = 31 degrees,
+    and the stack's 0.6 m stands on 0.4 m: it does not tip). With the noslip solver (the default)
+    no box moves 2 mm in 10 s beyond its drop onto the one below; without it the soft contacts let
+    the stack creep down the slope, as a wall did in the freestanding build."""
+    slope_deg = 15.0
+    x = 0.5 * (np.arange(9) - 4)
+    ground = grid_ground(np.tan(np.radians(slope_deg)) * x[:, None] + np.zeros((1, 9)))
+    R = rotation_about_axis([0.0, 1.0, 0.0], -np.radians(slope_deg))
+    gap = 0.001
+    bodies = [RigidBody.box(f"box{k}", HALF, mass_kg=MASS_KG,
+                            T_world_body=make_transform(R, R @ [0.0, 0.0, HALF[2] * (2 * k + 1) + gap * (k + 1)]))
+              for k in range(3)]
+    config = PhysicsConfig(max_time_s=10.0, noslip_iterations=noslip_iterations, rest_time_s=20.0)  # all 10 s
+    with PhysicsWorld.from_height_field(ground, config=config) as world:
+        result = world.settle(bodies)
+    assert result.simulated_s == pytest.approx(10.0, abs=0.05)
+    crept = result.translations_m - gap * np.arange(1, 4)  # less each box's drop onto the one below
+    assert bool(crept.max() > 0.005) is creeps, crept
+    if not creeps:
+        assert crept.max() < 0.002
+
+
 # --- toppling off a ledge ---------------------------------------------------------------------------
 @pytest.mark.parametrize(("overhang", "survives"), [(0.3, True), (0.45, True), (0.6, False), (0.75, False)])
 def test_box_overhanging_a_ledge_topples_beyond_half_its_length(overhang, survives):

@@ -78,6 +78,13 @@ class PhysicsConfig:
     impratio: float = 10.0
     """Frictional to normal impedance ratio with elliptic cones: stiff friction, so a stone on a
     slope below atan(mu) creeps < 1 mm in 2 s instead of ~6 mm with the defaults."""
+    noslip_iterations: int = 10
+    """Iterations of MuJoCo's noslip solver, a post-processor of each step that removes the slip
+    soft contacts allow below the friction limit (it keeps forces within the friction cones: a
+    block past atan(mu) still slides). Without it a wall creeps: the freestanding build's
+    85-stone wall, settled 12 s with every stone free, had 10 stones move more than 2 cm and 50
+    more than 5 mm (at most 6 cm); with 10 iterations none moved 2 cm and 3 moved 5 mm (at most
+    1 cm), in 31 s of wall time instead of 37 s (0: off, MuJoCo's default)."""
     max_hull_vertices: int | None = None
     """Cap on the vertices of each part's hull in MuJoCo (None: exact hulls). A cap shrinks parts."""
     model_cache_size: int = 64
@@ -99,6 +106,8 @@ class PhysicsConfig:
             raise InputError(f"friction_coefficient must be >= 0, got {self.friction_coefficient}")
         if not self.rest_time_s >= 0:
             raise InputError(f"rest_time_s must be >= 0, got {self.rest_time_s}")
+        if not (isinstance(self.noslip_iterations, int) and self.noslip_iterations >= 0):
+            raise InputError(f"noslip_iterations must be an integer >= 0, got {self.noslip_iterations!r}")
         if self.solver_iterations < 1 or self.model_cache_size < 1:
             raise InputError(f"solver_iterations and model_cache_size must be >= 1, got "
                              f"{self.solver_iterations}, {self.model_cache_size}")
@@ -583,6 +592,7 @@ class PhysicsWorld:
         spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
         spec.option.impratio = cfg.impratio
         spec.option.iterations = cfg.solver_iterations
+        spec.option.noslip_iterations = cfg.noslip_iterations
         # A diverged solve must stay visible (warning counter), not silently reset to qpos0.
         spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
         spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
