@@ -589,12 +589,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     parts = ConvexPartsCache(_cache_directory(args.db) / "convex")
     graspable = None
     if args.grasps:
-        from functools import partial
-
         import numpy as np
 
-        from drystone.construction.handling import placement_graspable
-        graspable = partial(placement_graspable, scene=scene, rng=np.random.default_rng([args.seed, 6]))
+        from drystone.construction.handling import GraspAtTarget
+        graspable = GraspAtTarget(scene, rng=np.random.default_rng([args.seed, 6]))
     with _progress() as bar:
         progress = _stage_progress(bar)
         result = plan(scene, wall, stones, config=config, parts=parts, executor=LocalExecutor(args.workers),

@@ -140,19 +140,22 @@ def test_placements_without_a_grasp_at_the_target_are_rejected_and_the_subset_so
     ungraspable = plain.placements[0].stone_id
     asked = []
 
-    def graspable(stone, T_world_stone, n_place):
-        asked.append((stone.id, T_world_stone, n_place))
+    def graspable(stone, T_world_stone, n_place, others):
+        asked.append((stone.id, T_world_stone, n_place, [other.id for other, _ in others]))
         return stone.id != ungraspable
 
     result = plan(scene, wall, stones, config=PlannerConfig(top=100, seeding=SeedingConfig(max_seeds=300)),
                   executor=LocalExecutor(1), graspable=graspable)
     assert result.ok and ungraspable not in [p.stone_id for p in result.placements]
     turned_down = result.rejected("no grasp")
-    assert len(turned_down) == result.counts["no grasp"] == sum(stone_id == ungraspable for stone_id, _, _ in asked) >= 1
+    assert len(turned_down) == result.counts["no grasp"] == sum(stone_id == ungraspable for stone_id, *_ in asked) >= 1
     assert np.all(result.seed_stone[turned_down] == [s.id for s in stones].index(ungraspable))
+    returned = {p.stone_id for p in result.placements}
     for placement in result.placements:
+        # asked with the approach it comes back with, the others returned with it already in place
         assert any(stone_id == placement.stone_id and np.array_equal(T, placement.T_world_stone)
-                   and np.array_equal(n, placement.n_place) for stone_id, T, n in asked)
+                   and np.array_equal(n, placement.n_place) and returned - {stone_id} <= set(others)
+                   for stone_id, T, n, others in asked)
     assert result.timings_s["grasps"] > 0
 
 

@@ -34,6 +34,7 @@ from drystone.geometry.transforms import invert_transform
 from drystone.grasping.grasp import plan_segment_grasps
 from drystone.grasping.gripper import HeapConfig, load_heap_config
 from drystone.grasping.pickplace import PickPlaceConfig, placement_grasps, plan_pick_and_place
+from drystone.planning.scene import PlacedStone
 from drystone.sim.grasp_sim import GraspSimConfig, SimGripper, simulate_grasp
 from drystone.sim.physics import HeightField, RigidBody
 
@@ -144,11 +145,27 @@ def placement_graspable(stone, T_world_target: np.ndarray, n_place: np.ndarray, 
                         pickplace: PickPlaceConfig = PickPlaceConfig()) -> bool:
     """Whether the gripper can place ``stone`` at ``T_world_target`` arriving along -``n_place``
     in ``scene``: the target end of `pick_for_placement`'s plan, with the same gripper and settings
-    (`drystone.grasping.pickplace.placement_grasps`). The planner asks it of its chosen placements
-    (`drystone.planning.planner.plan`'s ``graspable``), so that it returns none that would be
-    skipped here for want of a grasp at the target."""
+    (`drystone.grasping.pickplace.placement_grasps`). Grasps are sampled: one drawn again with
+    another ``rng`` (the pick's) may still find none where this found some, rarely."""
     return bool(placement_grasps(stone, T_world_target, n_place, scene, rng=rng, heap=_heap(heap), config=pickplace,
                                  T_world_base=T_world_base))
+
+
+class GraspAtTarget:
+    """The planner's ``graspable`` (`drystone.planning.planner.plan`) for a scene: `placement_graspable`
+    with the placements chosen beside the stone already in place, the machine model read once."""
+
+    def __init__(self, scene, *, rng: np.random.Generator, T_world_base: np.ndarray | None = None,
+                 heap: HeapConfig | None = None, pickplace: PickPlaceConfig = PickPlaceConfig()) -> None:
+        self.scene, self.rng, self.T_world_base = scene, rng, T_world_base
+        self.heap, self.pickplace = _heap(heap), pickplace
+
+    def __call__(self, stone, T_world_target: np.ndarray, n_place: np.ndarray, others: Sequence = ()) -> bool:
+        scene = self.scene
+        if others:
+            scene = replace(scene, placed=tuple(scene.placed) + tuple(PlacedStone(stone=s, T_world_stone=T) for s, T in others))
+        return placement_graspable(stone, T_world_target, n_place, scene, rng=self.rng, T_world_base=self.T_world_base,
+                                   heap=self.heap, pickplace=self.pickplace)
 
 
 def pick_for_placement(stone, *, T_world_believed: np.ndarray, T_world_true: np.ndarray, T_world_target: np.ndarray,

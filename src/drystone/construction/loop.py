@@ -45,8 +45,8 @@ from drystone.construction.finding import perception_finder, true_segment_finder
 from drystone.construction.handling import (
     HandlingConfig,
     HandlingResult,
+    GraspAtTarget,
     pick_for_placement,
-    placement_graspable,
 )
 from drystone.construction.refinement import (
     RefinementConfig,
@@ -537,8 +537,7 @@ class _Loop:
         scene = self.twin_scene()
         graspable = None
         if self.handling is not None and self.config.graspable_plans:
-            rng = np.random.default_rng([self.config.seed, iteration, 6])
-            graspable = partial(placement_graspable, scene=scene, rng=rng)
+            graspable = GraspAtTarget(scene, rng=np.random.default_rng([self.config.seed, iteration, 6]))
         result = plan(scene, self.wall, inventory, config=config, parts=self.parts, executor=self.executor,
                       progress=stage, graspable=graspable)
         step = self.step

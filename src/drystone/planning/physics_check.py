@@ -411,7 +411,9 @@ class RobustnessConfig:
     excluded; the fragile ones of the last round are dropped without another solve. With 4 (and
     10 cm / 10 deg, no pool), late iterations of the demo ran out of rounds at one candidate per
     round (14 stones, the wall's top over 48 % of the design, loaded, one worker); with 12 (quiet,
-    2 workers): 15 stones, none fell, its top over 68 % of the design, 6.6 min of compute."""
+    2 workers): 15 stones, none fell, its top over 68 % of the design, 6.6 min of compute. The
+    planner's other checks of chosen placements (an approach direction, a grasp at the target)
+    run in the same rounds and share this bound, with ``releases`` 0 too (`planner._Rounds`)."""
     pool: int = 24
     """From the second round on, each round checks, with the newly chosen placements, the best
     unchecked survivors by fitness up to this many in all (in one batch): late in a build most

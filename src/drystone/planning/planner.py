@@ -121,7 +121,7 @@ class Placement:
     fitness: float
     """v_i of Eq. 10."""
     n_place: np.ndarray
-    """(3,) unit, world frame: the stone arrives along -n_place over the last metre (NaN if none)."""
+    """(3,) unit, world frame: the stone arrives along -n_place over the last metre."""
     rmse_m: float
     probability: float
     """Classifier placeability probability (1 without a classifier)."""
@@ -148,7 +148,7 @@ class PlanResult:
     """Wall-clock seconds per stage (STAGES)."""
     counts: dict[str, int]
     """Candidates at each stage: seeds, physics-checked, survived, placeable, release-checked (by the
-    robustness check), fragile (rejected by it), no grasp (rejected by ``graspable``), chosen."""
+    robustness check), fragile (rejected by it), no approach, no grasp (rejected by ``graspable``), chosen."""
     stone_ids: tuple[str, ...]
     """The inventory's stone ids, indexed by ``seed_stone``."""
     seed_stone: np.ndarray
@@ -187,7 +187,7 @@ def plan(
     parts: ConvexPartsCache | None = None,
     executor: Executor | None = None,
     progress: Callable[[str, int, int], None] | None = None,
-    graspable: Callable[[Stone, np.ndarray, np.ndarray], bool] | None = None,
+    graspable: Callable[[Stone, np.ndarray, np.ndarray, list[tuple[Stone, np.ndarray]]], bool] | None = None,
 ) -> PlanResult:
     """One planner iteration (module docstring).
 
@@ -200,9 +200,10 @@ def plan(
         parts: convex decompositions (pass a `ConvexPartsCache` with a directory to keep them).
         executor: where registration and physics run (default: local processes, all cores).
         progress: called with (stage, done, total).
-        graspable: ``graspable(stone, T_world_stone (4, 4), n_place (3,)) -> bool``: whether the
-            robot can place ``stone`` at that pose arriving along -n_place (stage 6); called in
-            the main process, in a fixed order. None: not checked.
+        graspable: ``graspable(stone, T_world_stone (4, 4), n_place (3,), others) -> bool``: whether
+            the robot can place ``stone`` at that pose arriving along -n_place (stage 6) with
+            ``others``, [(Stone, (4, 4) pose)] of the placements chosen with it, already in place;
+            called in the main process, in a fixed order. None: not checked.
     """
     inventory = list(inventory)
     if not inventory:
@@ -219,7 +220,7 @@ def plan(
     count = len(seeds)
     rejection = np.full(count, REJECTIONS.index("not in top n_top"), dtype=np.int8)
     counts = {"seeds": count, "physics-checked": 0, "survived": 0, "placeable": 0, "release-checked": 0, "fragile": 0,
-              "no grasp": 0, "chosen": 0}
+              "no approach": 0, "no grasp": 0, "chosen": 0}
 
     candidates: dict[str, np.ndarray] = {}
 
@@ -284,7 +285,8 @@ def plan(
     rejection[checked.seed_index[keep[failed]]] = -rounds.verdict[failed]
     counts["release-checked"] = rounds.release_checked
     counts["fragile"] = int((rounds.verdict == -REJECTIONS.index("fragile")).sum())
-    counts["no grasp"] = int((rounds.verdict == -REJECTIONS.index("no grasp")).sum())
+    for name in ("no approach", "no grasp"):
+        counts[name] = int((rounds.verdict == -REJECTIONS.index(name)).sum())
     timings["subset"] = time.perf_counter() - start - timings["approach"] - timings["grasps"]
 
     placements = []
@@ -308,16 +310,25 @@ class _CheckedSubset:
     gap: float
 
 
+_GRASP_NEIGHBOURHOOD_M = 1.5
+"""A chosen placement passed by ``graspable`` is asked again when a placement chosen with it in a
+later round lies within this gap of it (between their bounding spheres): the open gripper and
+the last metre of the approach reach about this far beyond the stone."""
+
+
 class _Rounds:
     """The checks of the chosen placements, in rounds (stages 4-6 of the module docstring).
 
-    Each round checks the newly chosen placements: the robustness check (PlannerConfig.robustness,
-    in one batch on the executor), then, for those that pass, an approach direction and, when the
-    planner was given ``graspable``, a grasp at the target along it. Placements that fail a check
-    are excluded (fitness 0: never chosen again) and the subset is solved again, up to
-    ``robustness.rounds`` solves; those that fail in the last round are dropped without another
-    solve. ``verdict`` per kept candidate: 0 unchecked (or only release-checked), 1 passed, and
-    minus the index into REJECTIONS of the check it failed."""
+    Each round: the robustness check of the newly chosen placements (PlannerConfig.robustness, in
+    one batch on the executor; after a round with a fragile choice, the best unchecked survivors
+    with them, RobustnessConfig.pool); then the approach directions of all the robust chosen
+    placements together (each among the others, in whatever order they are built); then, when the
+    planner was given ``graspable``, a grasp at the target of each new one, with the others chosen
+    with it as obstacles (asked again when its approach changed or a new neighbour came within
+    _GRASP_NEIGHBOURHOOD_M). Placements that fail a check are excluded (fitness 0: never chosen
+    again) and the subset is solved again, up to ``robustness.rounds`` solves; those that fail in
+    the last round are dropped without another solve. ``verdict`` per kept candidate: 0 unchecked
+    (or only release-checked), 1 passed, minus the index into REJECTIONS of the check it failed."""
 
     def __init__(self, fitness, keep, checked, scene, inventory, parts, executor, config: PlannerConfig,
                  graspable, timings: dict[str, float]) -> None:
@@ -327,20 +338,27 @@ class _Rounds:
         self.verdict = np.zeros(len(keep), dtype=np.int8)
         self.robust = np.zeros(len(keep), dtype=bool) if config.robustness.releases else np.ones(len(keep), dtype=bool)
         self.n_place = np.full((len(keep), 3), np.nan)
+        self.grasped_with: dict[int, frozenset[int]] = {}  # passed by graspable, with these chosen beside it
         self.release_checked = 0
+        index = checked.stone_index[keep]
+        self.stones = [inventory[int(i)] for i in index]
+        self.radius = np.array([float(np.linalg.norm(s.low_vertices, axis=1).max()) for s in inventory])[index]
+        self.centre = checked.T_world_stone[keep, :3, 3]
 
     def run(self, subset, conflicts: ConflictGraph) -> _CheckedSubset:
         robust = self.config.robustness
         world = release_world(self.scene, self.parts, physics=self.config.physics, config=robust) if robust.releases else None
         rng = np.random.default_rng([self.config.seed, 5])
         subset_config = self.config.subset
+        pool = False
         try:
             for round_ in range(robust.rounds):
                 if world is not None:
-                    self.release(subset, round_, world, rng)
-                self.execute(subset.chosen[self.robust[subset.chosen] & (self.verdict[subset.chosen] == 0)])
+                    self.release(subset, world, rng, pool=pool)
+                self.execute(subset.chosen[self.robust[subset.chosen] & (self.verdict[subset.chosen] >= 0)])
                 if not (self.verdict[subset.chosen] < 0).any() or round_ == robust.rounds - 1:
                     break
+                pool = bool((self.verdict[subset.chosen] == -REJECTIONS.index("fragile")).any())
                 self.weights[self.verdict < 0] = 0.0
                 if not subset.optimal:
                     # HiGHS ran out of its budget on this program; the next differs by a few weights and
@@ -352,12 +370,12 @@ class _Rounds:
                 world.close()
         return _CheckedSubset(chosen=subset.chosen[self.verdict[subset.chosen] == 1], method=subset.method, gap=subset.gap)
 
-    def release(self, subset, round_: int, world, rng: np.random.Generator) -> None:
-        """The robustness check of the newly chosen placements and, after a round with failures,
-        of the best unchecked survivors with them (RobustnessConfig.pool)."""
+    def release(self, subset, world, rng: np.random.Generator, *, pool: bool) -> None:
+        """The robustness check of the newly chosen placements and, with ``pool`` (the last round
+        chose a fragile one), of the best unchecked survivors with them (RobustnessConfig.pool)."""
         robust = self.config.robustness
         new = subset.chosen[~self.robust[subset.chosen] & (self.verdict[subset.chosen] == 0)]
-        if round_ > 0 and len(new) < robust.pool:
+        if pool and len(new) < robust.pool:
             unchecked = np.flatnonzero(~self.robust & (self.verdict == 0) & (self.weights > 0))
             unchecked = unchecked[~np.isin(unchecked, new)]
             best = unchecked[np.argsort(-self.weights[unchecked], kind="stable")][:robust.pool - len(new)]
@@ -373,38 +391,45 @@ class _Rounds:
         self.robust[new[~fragile]] = True
         self.release_checked += len(new)
 
-    def execute(self, new: np.ndarray) -> None:
-        """The approach direction and, with ``graspable``, a grasp at the target of each of ``new``."""
-        if not len(new):
+    def execute(self, chosen: np.ndarray) -> None:
+        """The approach directions of the ``chosen`` (robust) placements together and, with
+        ``graspable``, a grasp at the target of each that needs one asked (class docstring)."""
+        if not len(chosen):
             return
-        candidates = self.keep[new]
-        stones = [self.inventory[int(i)] for i in self.checked.stone_index[candidates]]
+        poses = self.checked.T_world_stone[self.keep[chosen]]
         start = time.perf_counter()
-        approaches = approach_directions(self.scene, stones, self.checked.T_world_stone[candidates],
-                                         config=self.config.approach)
+        approaches = approach_directions(self.scene, [self.stones[k] for k in chosen], poses, config=self.config.approach)
         self.timings["approach"] += time.perf_counter() - start
-        for k, stone, candidate, approach in zip(new, stones, candidates, approaches):
+        for k, T, approach in zip(chosen, poses, approaches):
             if not approach.ok:
                 self.verdict[k] = -REJECTIONS.index("no approach")
                 continue
+            turned = not np.array_equal(self.n_place[k], approach.n_place)
             self.n_place[k] = approach.n_place
-            self.verdict[k] = 1 if self.grasp_at_target(stone, self.checked.T_world_stone[candidate], approach.n_place) \
-                else -REJECTIONS.index("no grasp")
-
-    def grasp_at_target(self, stone: Stone, T_world_stone: np.ndarray, n_place: np.ndarray) -> bool:
-        if self.graspable is None:
-            return True
-        start = time.perf_counter()
-        found = bool(self.graspable(stone, T_world_stone.copy(), n_place.copy()))
-        self.timings["grasps"] += time.perf_counter() - start
-        return found
+            if self.graspable is None:
+                self.verdict[k] = 1
+                continue
+            beside = frozenset(int(j) for j in chosen if j != k)
+            gap = np.linalg.norm(self.centre[list(beside)] - self.centre[k], axis=1) - self.radius[list(beside)] - self.radius[k]
+            near = {j for j, g in zip(beside, gap) if g < _GRASP_NEIGHBOURHOOD_M}
+            if self.verdict[k] == 1 and not turned and near <= self.grasped_with[k]:
+                continue
+            others = [(self.stones[j], self.checked.T_world_stone[self.keep[j]].copy()) for j in sorted(beside)]
+            start = time.perf_counter()
+            found = bool(self.graspable(self.stones[k], T.copy(), approach.n_place.copy(), others))
+            self.timings["grasps"] += time.perf_counter() - start
+            self.verdict[k] = 1 if found else -REJECTIONS.index("no grasp")
+            if found:
+                self.grasped_with[k] = beside
 
     def reason(self) -> str:
         """Why no placement came through the checks (when none did)."""
         failed = [name for name in ("fragile", "no approach", "no grasp") if (self.verdict == -REJECTIONS.index(name)).any()]
+        if not failed:
+            return "the compatible subset was empty"
         explained = {"fragile": "failed the robustness check", "no approach": "had no free approach direction",
                      "no grasp": "had no grasp at the target"}
-        return "every chosen placement " + (" or ".join(explained[name] for name in failed) or "was dropped")
+        return "every chosen placement " + " or ".join(explained[name] for name in failed)
 
 
 def _quaternion(R: np.ndarray) -> list[float]:
