@@ -74,6 +74,22 @@ def test_a_box_is_grasped_across_opposite_faces(box_grasps):
     assert costs == sorted(costs)
 
 
+def test_sampling_stops_at_the_first_grasp_accepted():
+    """``accept``: the same hypotheses in the same order, stopping at the first valid grasp it
+    accepts; accepting none evaluates them all and returns none."""
+    target = box_target(np.random.default_rng(3))
+    config = GraspConfig(sample_count=60)
+    every = sample_grasps(target, rng=np.random.default_rng(5), config=config)
+    seen = []
+    across_y = sample_grasps(target, rng=np.random.default_rng(5), config=config,
+                             accept=lambda grasp: seen.append(grasp) or abs(grasp.T_world_ee[1, 1]) > 0.9)
+    assert len(across_y.grasps) == 1 and abs(across_y.grasps[0].T_world_ee[1, 1]) > 0.9
+    assert across_y.hypotheses < every.hypotheses and all(abs(g.T_world_ee[1, 1]) <= 0.9 for g in seen[:-1])
+    assert any(np.array_equal(across_y.grasps[0].T_world_ee, g.T_world_ee) for g in every.grasps)
+    none = sample_grasps(target, rng=np.random.default_rng(5), config=config, accept=lambda grasp: False)
+    assert none.grasps == () and none.hypotheses == every.hypotheses
+
+
 def test_the_best_box_grasp_comes_from_above_near_the_centroid(box_grasps):
     _, found = box_grasps
     best = found.best

@@ -88,6 +88,12 @@ def test_the_target_end_alone_finds_grasps_from_above_into_the_pit_and_none_from
     assert len(grasps) <= FAST.place_candidates
     assert placement_grasps(box_stone, TARGET, [1.0, 0.0, 0.0], pit_scene, rng=np.random.default_rng(4), config=FAST,
                             T_world_base=BASE) == []
+    # whether there is one: the first found, one of the full search's (the same samples, in order)
+    first = placement_grasps(box_stone, TARGET, [0.0, 0.0, 1.0], pit_scene, rng=np.random.default_rng(4), config=FAST,
+                             T_world_base=BASE, first=True)
+    assert len(first) == 1 and first[0].T_world_ee[2, 2] > 0.9
+    assert placement_grasps(box_stone, TARGET, [1.0, 0.0, 0.0], pit_scene, rng=np.random.default_rng(4), config=FAST,
+                            T_world_base=BASE, first=True) == []
 
 
 def test_a_flat_slab_lying_upside_down_is_tipped_over_onto_its_other_side():

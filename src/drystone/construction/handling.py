@@ -148,7 +148,7 @@ def placement_graspable(stone, T_world_target: np.ndarray, n_place: np.ndarray, 
     (`drystone.grasping.pickplace.placement_grasps`). Grasps are sampled: one drawn again with
     another ``rng`` (the pick's) may still find none where this found some, rarely."""
     return bool(placement_grasps(stone, T_world_target, n_place, scene, rng=rng, heap=_heap(heap), config=pickplace,
-                                 T_world_base=T_world_base))
+                                 T_world_base=T_world_base, first=True))
 
 
 class GraspAtTarget:

@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numba
@@ -794,10 +795,13 @@ test after it sees every point it would have seen."""
 def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: GripperConfig = _GRIPPER,
                   config: GraspConfig = GraspConfig(), arm: ArmConfig | None = None,
                   T_world_base: np.ndarray | None = None, keep: int | None = None,
-                  candidates: np.ndarray | None = None, stay_at_candidates: bool = True) -> GraspSet:
+                  candidates: np.ndarray | None = None, stay_at_candidates: bool = True,
+                  accept: Callable[[Grasp], bool] | None = None) -> GraspSet:
     """Valid grasps on ``target``, ranked (module docstring); ``keep`` caps how many come back;
     ``candidates`` (indices into the target's points) restricts where sample points may lie (and
     then, with ``stay_at_candidates``, the grasps stay at them: no slide onto the centroid).
+    ``accept``: sampling stops at the first valid grasp it accepts, which comes back alone (whether
+    one exists, not the best: the hypotheses after it are not evaluated); none accepted, none.
 
     On a site's map the neighbourhood of a sample point holds up to 10^5 points; its first cut
     (`_footprint_first_cut`) and the collision boxes (`_any_in_boxes`) are compiled: on eight
@@ -860,10 +864,13 @@ def sample_grasps(target: GraspTarget, *, rng: np.random.Generator, gripper: Gri
                 T[:3, 3] = origin + R @ shift
                 check = _evaluate(T, float(opening), object_local - shift, object_near, obstacle_local - shift, target,
                                   gripper, config, arm, T_world_base, centre=True)
-                if check.ok:
-                    grasps.append(check.grasp)
-                else:
+                if not check.ok:
                     rejected[check.reason] += 1
+                elif accept is None:
+                    grasps.append(check.grasp)
+                elif accept(check.grasp):
+                    return GraspSet(grasps=(check.grasp,), hypotheses=hypotheses, rejected=rejected,
+                                    planning_time_s=time.perf_counter() - start)
     grasps.sort(key=lambda grasp: grasp.cost)
     if keep is not None:
         grasps = grasps[:keep]

@@ -323,14 +323,16 @@ def plan_pick_and_place(stone, T_world_current: np.ndarray, T_world_target: np.n
 
 def placement_grasps(stone, T_world_target: np.ndarray, n_place: np.ndarray, scene, *, rng: np.random.Generator,
                      heap: HeapConfig = _HEAP, config: PickPlaceConfig = PickPlaceConfig(),
-                     T_world_base: np.ndarray | None = None) -> list[Grasp]:
+                     T_world_base: np.ndarray | None = None, first: bool = False) -> list[Grasp]:
     """The grasps that can place ``stone`` at ``T_world_target`` (4, 4) arriving along -``n_place``
     (3,) in ``scene``: force-closed, reachable and collision-free there and along the placement
     motion, best first, at most ``config.place_candidates``. The first step of
     `plan_pick_and_place`, without the pick end: when this is empty the placement cannot be
-    executed, wherever the stone lies (a reorientation changes the pick, not the place)."""
+    executed, wherever the stone lies (a reorientation changes the pick, not the place).
+    ``first``: only whether there is one, the first found (sampling stops there; on three top
+    stones of the freestanding wall a check that found one took 0.4-8 s instead of 14-24 s)."""
     T_target, n_place = _target_inputs(T_world_target, n_place, scene)
-    return _Planner(stone, scene, rng, heap, config, T_world_base, None).place_grasps(T_target, n_place)
+    return _Planner(stone, scene, rng, heap, config, T_world_base, None).place_grasps(T_target, n_place, first=first)
 
 
 def _target_inputs(T_world_target: np.ndarray, n_place: np.ndarray, scene) -> tuple[np.ndarray, np.ndarray]:
@@ -382,7 +384,7 @@ class _Planner:
         return check.grasp
 
     # the target end -----------------------------------------------------------------------
-    def place_grasps(self, T_target: np.ndarray, n_place: np.ndarray) -> list[Grasp]:
+    def place_grasps(self, T_target: np.ndarray, n_place: np.ndarray, *, first: bool = False) -> list[Grasp]:
         cfg = self.config
         obstacles = self.obstacles(T_target[:3, 3], placed=True)
         target = self.target_at(T_target, obstacles)
@@ -393,8 +395,13 @@ class _Planner:
         if not np.any(exposed):
             self.target_grasps = target
             return []
+        accept = (lambda grasp: self.approach_free(grasp, T_target, n_place, obstacles)) if first else None
         found = sample_grasps(target, rng=self.rng, gripper=self.heap.gripper, config=cfg.grasp, arm=self.heap.arm,
-                              T_world_base=self.T_world_base, candidates=np.flatnonzero(exposed), stay_at_candidates=False)
+                              T_world_base=self.T_world_base, candidates=np.flatnonzero(exposed), stay_at_candidates=False,
+                              accept=accept)
+        if first:
+            self.target_grasps = target
+            return list(found.grasps)
         kept = []
         for grasp in found.grasps:
             if self.approach_free(grasp, T_target, n_place, obstacles):
