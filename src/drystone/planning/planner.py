@@ -13,11 +13,11 @@ Stages, each timed, each rejected candidate keeping the stage and the reason tha
    the paper): each chosen placement is released a few times under sampled execution error
    (`drystone.planning.physics_check.release_check`); the fragile ones are excluded and the
    subset solved again (PlannerConfig.robustness; timed with the subset);
-5. the approach direction n_place of each chosen placement (paper, "Pick and place"); one with
-   none is excluded and the subset solved again;
+5. the approach direction n_place of each chosen placement among the others (paper, "Pick and
+   place"); one with none is dropped;
 6. when the caller gives ``graspable`` (not in the paper): a grasp at the target along n_place,
    so that every placement returned can be executed. The construction loop checks with its
-   gripper (`drystone.construction.handling.placement_graspable`); in the freestanding build,
+   gripper (`drystone.construction.handling.GraspAtTarget`); in the freestanding build,
    before this check, 46 of 169 planned placements had no grasp at the target and were skipped
    after planning. One without a grasp is excluded and the subset solved again.
 
@@ -283,10 +283,11 @@ def plan(
     rejection[checked.seed_index[keep]] = REJECTIONS.index("conflict")
     failed = rounds.verdict < 0
     rejection[checked.seed_index[keep[failed]]] = -rounds.verdict[failed]
+    rejection[checked.seed_index[keep[rounds.no_approach()]]] = REJECTIONS.index("no approach")
     counts["release-checked"] = rounds.release_checked
     counts["fragile"] = int((rounds.verdict == -REJECTIONS.index("fragile")).sum())
-    for name in ("no approach", "no grasp"):
-        counts[name] = int((rounds.verdict == -REJECTIONS.index(name)).sum())
+    counts["no approach"] = len(rounds.no_approach())
+    counts["no grasp"] = int((rounds.verdict == -REJECTIONS.index("no grasp")).sum())
     timings["subset"] = time.perf_counter() - start - timings["approach"] - timings["grasps"]
 
     placements = []
@@ -325,10 +326,14 @@ class _Rounds:
     placements together (each among the others, in whatever order they are built); then, when the
     planner was given ``graspable``, a grasp at the target of each new one, with the others chosen
     with it as obstacles (asked again when its approach changed or a new neighbour came within
-    _GRASP_NEIGHBOURHOOD_M). Placements that fail a check are excluded (fitness 0: never chosen
-    again) and the subset is solved again, up to ``robustness.rounds`` solves; those that fail in
-    the last round are dropped without another solve. ``verdict`` per kept candidate: 0 unchecked
-    (or only release-checked), 1 passed, minus the index into REJECTIONS of the check it failed."""
+    _GRASP_NEIGHBOURHOOD_M). Placements that fail the robustness check or the grasp check are
+    excluded (fitness 0: never chosen again) and the subset is solved again, up to
+    ``robustness.rounds`` solves; those that fail in the last round are dropped without another
+    solve. One with no approach direction among the others chosen is ``blocked``: not excluded
+    (alone, or beside other placements, it may have one), dropped if it still is at the end, as the
+    planner did before these rounds (on the demo wall, excluding them left iterations with no
+    placement at all). ``verdict`` per kept candidate: 0 unchecked (or only release-checked), 1
+    passed, minus the index into REJECTIONS of the check it failed."""
 
     def __init__(self, fitness, keep, checked, scene, inventory, parts, executor, config: PlannerConfig,
                  graspable, timings: dict[str, float]) -> None:
@@ -338,6 +343,8 @@ class _Rounds:
         self.verdict = np.zeros(len(keep), dtype=np.int8)
         self.robust = np.zeros(len(keep), dtype=bool) if config.robustness.releases else np.ones(len(keep), dtype=bool)
         self.n_place = np.full((len(keep), 3), np.nan)
+        self.blocked = np.zeros(len(keep), dtype=bool)
+        self.final = np.zeros(0, dtype=np.int64)  # the last subset solved
         self.grasped_with: dict[int, frozenset[int]] = {}  # passed by graspable, with these chosen beside it
         self.release_checked = 0
         index = checked.stone_index[keep]
@@ -368,7 +375,9 @@ class _Rounds:
         finally:
             if world is not None:
                 world.close()
-        return _CheckedSubset(chosen=subset.chosen[self.verdict[subset.chosen] == 1], method=subset.method, gap=subset.gap)
+        self.final = subset.chosen
+        passed = (self.verdict[subset.chosen] == 1) & ~self.blocked[subset.chosen]
+        return _CheckedSubset(chosen=subset.chosen[passed], method=subset.method, gap=subset.gap)
 
     def release(self, subset, world, rng: np.random.Generator, *, pool: bool) -> None:
         """The robustness check of the newly chosen placements and, with ``pool`` (the last round
@@ -401,8 +410,8 @@ class _Rounds:
         approaches = approach_directions(self.scene, [self.stones[k] for k in chosen], poses, config=self.config.approach)
         self.timings["approach"] += time.perf_counter() - start
         for k, T, approach in zip(chosen, poses, approaches):
+            self.blocked[k] = not approach.ok
             if not approach.ok:
-                self.verdict[k] = -REJECTIONS.index("no approach")
                 continue
             turned = not np.array_equal(self.n_place[k], approach.n_place)
             self.n_place[k] = approach.n_place
@@ -422,9 +431,14 @@ class _Rounds:
             if found:
                 self.grasped_with[k] = beside
 
+    def no_approach(self) -> np.ndarray:
+        """The kept candidates of the last subset dropped for want of an approach direction."""
+        return self.final[self.blocked[self.final] & (self.verdict[self.final] >= 0)]
+
     def reason(self) -> str:
         """Why no placement came through the checks (when none did)."""
-        failed = [name for name in ("fragile", "no approach", "no grasp") if (self.verdict == -REJECTIONS.index(name)).any()]
+        failed = [name for name in ("fragile", "no grasp") if (self.verdict == -REJECTIONS.index(name)).any()]
+        failed += ["no approach"] if len(self.no_approach()) else []
         if not failed:
             return "the compatible subset was empty"
         explained = {"fragile": "failed the robustness check", "no approach": "had no free approach direction",
