@@ -16,6 +16,7 @@ from scipy.spatial import ConvexHull
 from drystone.geometry.transforms import make_transform, rotation_about_axis
 from drystone.sim.convex import convex_parts
 from drystone.sim.physics import (
+    WALL_NOSLIP_ITERATIONS,
     DropResult,
     FakePhysicsWorld,
     HeightField,
@@ -101,12 +102,13 @@ def test_box_on_a_slope_slides_only_beyond_atan_mu(slope_deg, survives):
         assert moved[0] < 0 and moved[2] < 0 and abs(moved[1]) < 0.5 * abs(moved[0])
 
 
-@pytest.mark.parametrize(("noslip_iterations", "creeps"), [(10, False), (0, True)])
+@pytest.mark.parametrize(("noslip_iterations", "creeps"), [(WALL_NOSLIP_ITERATIONS, False), (0, True)])
 def test_a_stack_on_a_gentle_slope_stays_put_for_ten_seconds(noslip_iterations, creeps):
     """Static friction holds a stack of three boxes on a 15 degree slope (atan 0.6 = 31 degrees,
-    and the stack's 0.6 m stands on 0.4 m: it does not tip). With the noslip solver (the default)
-    no box moves 2 mm in 10 s beyond its drop onto the one below; without it the soft contacts let
-    the stack creep down the slope, as a wall did in the freestanding build."""
+    and the stack's 0.6 m stands on 0.4 m: it does not tip). With the noslip solver (as a wall is
+    settled, WALL_NOSLIP_ITERATIONS) no box moves 2 mm in 10 s beyond its drop onto the one below;
+    without it the soft contacts let the stack creep down the slope, as a wall did in the
+    freestanding build."""
     slope_deg = 15.0
     x = 0.5 * (np.arange(9) - 4)
     ground = grid_ground(np.tan(np.radians(slope_deg)) * x[:, None] + np.zeros((1, 9)))

@@ -25,7 +25,7 @@ from drystone.errors import InputError
 from drystone.planning.physics_check import ConvexPartsCache
 from drystone.planning.scene import PlacedStone, Scene
 from drystone.planning.wall import parse_wall_design, wall_from_design
-from drystone.sim.physics import PhysicsConfig, PhysicsWorld, RigidBody
+from drystone.sim.physics import WALL_NOSLIP_ITERATIONS, PhysicsConfig, PhysicsWorld, RigidBody
 from drystone.twin.builds import json_ready
 from drystone.twin.database import Inventory
 from drystone.twin.records import EventRecord, PlacementRecord
@@ -49,7 +49,8 @@ def rest_check(database: Inventory, build_id: int, *, parts: ConvexPartsCache, s
         return {"stones": 0, "at_rest": True, "moved": [], "max_translation_m": 0.0, "max_rotation_deg": 0.0}
     thresholds = PhysicsConfig()
     bodies = [RigidBody.from_stone(p.stone, p.T_world_stone, convex_parts=parts(p.stone)) for p in scene.placed]
-    with PhysicsWorld(scene.ground_vertices, scene.ground_faces, config=PhysicsConfig(max_time_s=settle_time_s)) as world:
+    config = PhysicsConfig(max_time_s=settle_time_s, noslip_iterations=WALL_NOSLIP_ITERATIONS)  # the loop's own physics
+    with PhysicsWorld(scene.ground_vertices, scene.ground_faces, config=config) as world:
         settled = world.settle(bodies)
     moved = [{"stone_id": r.stone_id, "translation_m": float(t), "rotation_deg": float(a)}
              for r, t, a in zip(records, settled.translations_m, settled.rotations_deg)

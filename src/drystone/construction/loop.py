@@ -85,7 +85,14 @@ from drystone.planning.wall import (
 )
 from drystone.sim.execution import ExecutionErrorConfig, back_off, perturbed_pose
 from drystone.sim.lidar import LidarScene, SiteLidarConfig, sensor_positions
-from drystone.sim.physics import HeightField, PhysicsConfig, PhysicsWorld, RigidBody, SettleResult
+from drystone.sim.physics import (
+    WALL_NOSLIP_ITERATIONS,
+    HeightField,
+    PhysicsConfig,
+    PhysicsWorld,
+    RigidBody,
+    SettleResult,
+)
 from drystone.sim.stones import StoneGeneratorConfig
 from drystone.stones.record import Stone
 from drystone.twin.database import Inventory
@@ -626,7 +633,8 @@ class _Loop:
         far = [r for r in wall_records if r.step not in near_steps]
         moving = [self.body(self.stones[r.stone_id], r.T_settled) for r in near] + ([self.body(stone, T)] if released else [])
         with PhysicsWorld(*self.ground_mesh, [self.body(self.stones[r.stone_id], r.T_settled) for r in far],
-                          config=PhysicsConfig(max_time_s=self.config.settle_time_s)) as world:
+                          config=PhysicsConfig(max_time_s=self.config.settle_time_s,
+                                              noslip_iterations=WALL_NOSLIP_ITERATIONS)) as world:
             return near, far, world.settle(moving)
 
     def body(self, stone: Stone, T: np.ndarray) -> RigidBody:
@@ -761,7 +769,7 @@ class _Loop:
             return False
         step = self.step - 1
         bodies = [self.body(self.stones[r.stone_id], r.T_settled) for r in wall_records]
-        limit = PhysicsConfig(max_time_s=self.config.whole_wall_settle_time_s)
+        limit = PhysicsConfig(max_time_s=self.config.whole_wall_settle_time_s, noslip_iterations=WALL_NOSLIP_ITERATIONS)
         with PhysicsWorld(*self.ground_mesh, config=limit) as world:
             settled = world.settle(bodies)
         truth = {r.step: T for r, T in zip(wall_records, settled.T_world_body_final)}

@@ -37,6 +37,7 @@ import numpy as np
 from drystone.errors import InputError
 from drystone.sim.physics import (
     GRAVITY_M_S2,
+    WALL_NOSLIP_ITERATIONS,
     HeightField,
     PhysicsConfig,
     PhysicsWorld,
@@ -85,8 +86,9 @@ class ProbeConfig:
     dynamic in every push (exact; 0.11, 0.30 and 0.94 s a push for 7, 30 and 69 stones)."""
     settle: bool = True
     """Settle the whole wall once before probing (poses from a scan are not a physics rest state)."""
-    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
-    """Engine parameters (friction, time step, rest speeds used for the motion onset)."""
+    physics: PhysicsConfig = field(default_factory=lambda: PhysicsConfig(noslip_iterations=WALL_NOSLIP_ITERATIONS))
+    """Engine parameters (friction, time step, rest speeds used for the motion onset); the loop's
+    own physics (`drystone.sim.physics.WALL_NOSLIP_ITERATIONS`)."""
 
     def __post_init__(self) -> None:
         for name in ("threshold_weight_fraction", "ramp_s", "slip_m", "rock_deg"):

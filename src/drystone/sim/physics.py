@@ -43,6 +43,18 @@ from drystone.geometry.transforms import check_transform, rotation_angle
 GRAVITY_M_S2 = 9.81
 """Standard gravity, along -z of the world frame."""
 
+WALL_NOSLIP_ITERATIONS = 10
+"""`PhysicsConfig.noslip_iterations` of the simulation a wall is built in (the construction loop's
+truth: every settle, and the final rest check). Without it a wall creeps: the freestanding
+build's 85-stone wall, settled 12 s with every stone free, had 10 stones move more than 2 cm and
+50 more than 5 mm (at most 6 cm); with 10 iterations none moved 2 cm and 3 moved 5 mm (at most
+1 cm), in 31 s of wall time instead of 37 s. The planner's drops and releases keep 0: with the
+noslip solver there too, the demo wall's late planner iterations had 280-410 survivors of the
+physics check instead of 1-42, three quarters of them failing the robustness check, and its
+rounds ran out before they found a placement (4 of 12 iterations came back empty, the wall
+stuck at 66 % of its top); without it, creep past 2 cm in the drop rejects such marginal poses
+first."""
+
 REASONS = ("rested", "moved", "time_limit", "unstable")
 """Why a simulation stopped: the body came to rest; it moved beyond a threshold (stopped early,
 not survived); the time limit came first; the solver diverged (not survived)."""
@@ -78,13 +90,11 @@ class PhysicsConfig:
     impratio: float = 10.0
     """Frictional to normal impedance ratio with elliptic cones: stiff friction, so a stone on a
     slope below atan(mu) creeps < 1 mm in 2 s instead of ~6 mm with the defaults."""
-    noslip_iterations: int = 10
+    noslip_iterations: int = 0
     """Iterations of MuJoCo's noslip solver, a post-processor of each step that removes the slip
     soft contacts allow below the friction limit (it keeps forces within the friction cones: a
-    block past atan(mu) still slides). Without it a wall creeps: the freestanding build's
-    85-stone wall, settled 12 s with every stone free, had 10 stones move more than 2 cm and 50
-    more than 5 mm (at most 6 cm); with 10 iterations none moved 2 cm and 3 moved 5 mm (at most
-    1 cm), in 31 s of wall time instead of 37 s (0: off, MuJoCo's default)."""
+    block past atan(mu) still slides). 0 (MuJoCo's default) for the planner's checks; the
+    construction loop settles its wall with `WALL_NOSLIP_ITERATIONS`."""
     max_hull_vertices: int | None = None
     """Cap on the vertices of each part's hull in MuJoCo (None: exact hulls). A cap shrinks parts."""
     model_cache_size: int = 64

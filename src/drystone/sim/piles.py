@@ -97,12 +97,10 @@ class PileConfig:
     density_kg_m3: float = MATERIAL_DENSITY_KG_M3["gneiss"]
     """Density of imported stones (generated stones carry their material's)."""
     physics: PhysicsConfig = field(default_factory=lambda: PhysicsConfig(
-        max_time_s=2.0, rest_time_s=0.1, rest_speed_m_s=0.02, rest_angular_speed_rad_s=0.1, noslip_iterations=0))
+        max_time_s=2.0, rest_time_s=0.1, rest_speed_m_s=0.02, rest_angular_speed_rad_s=0.1))
     """Settling of each drop group: two simulated seconds let a group released up to ~1.5 m above
     the stones before it land and stop; looser rest speeds than a placement check (a picture needs
-    no millimetres), so a settle costs about 40 % less. Without the noslip solver, as the piles the
-    shipped segmenter was trained and benchmarked on were made (creep of a few millimetres does
-    not show in a picture)."""
+    no millimetres), so a settle costs about 40 % less."""
     drop_group_size: int = 13
     """Stones released together; each group falls onto the settled stones of the groups before it."""
     release_gap_m: float = 0.05
