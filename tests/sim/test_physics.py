@@ -87,14 +87,15 @@ def test_box_dropped_from_high_above_does_not_survive_and_stops_early(flat_world
 
 
 # --- friction: slopes either side of atan(mu) ------------------------------------------------------
+@pytest.mark.parametrize("noslip_iterations", [0, WALL_NOSLIP_ITERATIONS])
 @pytest.mark.parametrize(("slope_deg", "survives"), [(25.0, True), (36.0, False)])
-def test_box_on_a_slope_slides_only_beyond_atan_mu(slope_deg, survives):
+def test_box_on_a_slope_slides_only_beyond_atan_mu(slope_deg, survives, noslip_iterations):
     assert np.degrees(np.arctan(PhysicsConfig().friction_coefficient)) == pytest.approx(30.96, abs=0.01)
     x = 0.5 * (np.arange(9) - 4)
     ground = grid_ground(np.tan(np.radians(slope_deg)) * x[:, None] + np.zeros((1, 9)))  # rises along +x
     R = rotation_about_axis([0.0, 1.0, 0.0], -np.radians(slope_deg))  # bottom face on the slope
     body = RigidBody.box("box", HALF, mass_kg=MASS_KG, T_world_body=make_transform(R, R @ [0.0, 0.0, HALF[2]]))
-    with PhysicsWorld.from_height_field(ground) as world:
+    with PhysicsWorld.from_height_field(ground, config=PhysicsConfig(noslip_iterations=noslip_iterations)) as world:
         result = world.drop(body)
     assert result.survived is survives
     if not survives:  # it slid down the slope (towards -x), not sideways
