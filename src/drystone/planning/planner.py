@@ -331,9 +331,8 @@ class _Rounds:
     ``robustness.rounds`` solves; those that fail in the last round are dropped without another
     solve. One with no approach direction among the others chosen is ``blocked``: not excluded
     (alone, or beside other placements, it may have one), dropped if it still is at the end, as the
-    planner did before these rounds (on the demo wall, excluding them left iterations with no
-    placement at all). ``verdict`` per kept candidate: 0 unchecked (or only release-checked), 1
-    passed, minus the index into REJECTIONS of the check it failed."""
+    planner did before these rounds. ``verdict`` per kept candidate: 0 unchecked (or only
+    release-checked), 1 passed, minus the index into REJECTIONS of the check it failed."""
 
     def __init__(self, fitness, keep, checked, scene, inventory, parts, executor, config: PlannerConfig,
                  graspable, timings: dict[str, float]) -> None:
