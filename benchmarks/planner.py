@@ -1,7 +1,7 @@
 """Planner benchmark: one full planner iteration on a 15 m straight wall.
 
     python benchmarks/planner.py [--stones 40] [--course 24] [--workers 2] [--seeds 20000] [--top 5000]
-                                 [--spread-seeds] [--top-per-stone]
+                                 [--spread-seeds] [--top-per-stone] [--core-seeds] [--volume-exponent P]
 
 A 15 m straight freestanding wall (the paper's section: 1.7 m mean thickness, 3 deg batter) with a
 partially built first course of ``--course`` generated stones, and ``--stones`` other generated
@@ -21,6 +21,8 @@ import dataclasses
 import os
 import time
 
+import numpy as np
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -35,6 +37,10 @@ def main() -> None:
                              "the construction loop's default, BuildConfig.spread_seeds)")
     parser.add_argument("--top-per-stone", action="store_true",
                         help="n_top shared over the stones instead of the paper's one ranking (PlannerConfig.top_per_stone)")
+    parser.add_argument("--core-seeds", action="store_true",
+                        help="seed the hollows of the wall's core too (RimConfig.core_frames; BuildConfig.core_seeds)")
+    parser.add_argument("--volume-exponent", type=float, default=None,
+                        help="fitness size term q_volume = (V / V_max)^P (SubsetConfig.volume_exponent; 0: off)")
     args = parser.parse_args()
 
     from drystone.construction.inventory import digitize_generated
@@ -42,6 +48,7 @@ def main() -> None:
     from drystone.planning.executor import LocalExecutor
     from drystone.planning.physics_check import ConvexPartsCache
     from drystone.planning.planner import REJECTIONS, PlannerConfig, plan
+    from drystone.planning.rim import RimConfig
     from drystone.planning.scene import Scene
     from drystone.planning.seeding import SeedingConfig
     from drystone.planning.wall import WallDesign, wall_from_design
@@ -63,7 +70,10 @@ def main() -> None:
 
     seeding = SeedingConfig(max_seeds=args.seeds, frame_correspondences=60 if args.spread_seeds else 0,
                             spread_over_frames=args.spread_seeds)
-    config = PlannerConfig(seeding=seeding, top=args.top, top_per_stone=args.top_per_stone)
+    config = PlannerConfig(seeding=seeding, rim=RimConfig(core_frames=args.core_seeds), top=args.top,
+                           top_per_stone=args.top_per_stone)
+    if args.volume_exponent is not None:
+        config = dataclasses.replace(config, subset=dataclasses.replace(config.subset, volume_exponent=args.volume_exponent))
     if args.releases is not None:
         config = dataclasses.replace(config, robustness=dataclasses.replace(config.robustness, releases=args.releases))
     children, main_cpu = _cpu_s()
@@ -80,6 +90,11 @@ def main() -> None:
     print("  rejected:   " + ", ".join(f"{name} {int((result.rejection == k).sum())}" for k, name in enumerate(REJECTIONS) if k))
     print(f"  subset by {result.subset_method} (gap {100 * result.subset_gap:.2f} %); {len(result.placements)} placements "
           f"(paper ~4; goal >= 4):")
+    by_id = {s.id: s for s in inventory}
+    chosen = [by_id[p.stone_id].mass for p in result.placements]
+    print(f"  stone volume placed {sum(m.volume_m3 for m in chosen):.2f} m^3; mean mass placed "
+          f"{np.mean([m.mass_kg for m in chosen]) if chosen else float('nan'):.0f} kg, "
+          f"of the inventory {np.mean([s.mass.mass_kg for s in inventory]):.0f} kg")
     for p in result.placements:
         x, y, z = p.T_world_stone[:3, 3]
         print(f"    {p.stone_id}  at ({x:5.2f}, {y:5.2f}, {z:4.2f}) m  fitness {p.fitness:.2f}  rmse {100 * p.rmse_m:.1f} cm  "

@@ -94,3 +94,45 @@ def test_complete_wall_has_no_rim(wall):
     high = Scene.flat_ground((-3.0, -4.0), (13.0, 4.0), z_m=5.0)
     rim = find_rim(wall, high)
     assert not rim.ok and "complete" in rim.reason
+
+
+@pytest.fixture(scope="module")
+def faced(ground):
+    """Two 6 m blocks 0.5 m high along both faces (x 2-8), an empty core between them."""
+    bar = trimesh.creation.box(extents=[6.0, 0.6, 0.5])
+    stone = stone_from_mesh(bar.vertices, bar.faces, stone_id="bar").stone
+    scene = ground.with_stone(stone, make_transform(np.eye(3), [5.0, -0.62, 0.25]))
+    return scene.with_stone(stone, make_transform(np.eye(3), [5.0, 0.62, 0.25]))
+
+
+def test_core_frames_lie_in_the_hollow_between_the_faces_turned_to_the_nearer_face(wall, faced):
+    config = RimConfig(core_frames=True)
+    rim = find_rim(wall, faced, config=config)
+    assert rim.ok and len(rim.core_points) == len(rim.T_world_core) > 0
+    points, frames = rim.core_points, rim.T_world_core
+    # In the hollow (its sides sloped by the top surface's smoothing), never on top of a bar.
+    assert np.all(points[:, 2] <= 0.5 - config.core_hollow_m + 1e-6)
+    assert np.median(points[:, 2]) < 0.01
+    in_core = (points[:, 0] > 3.0) & (points[:, 0] < 7.0)
+    assert np.all(np.abs(points[in_core, 1]) < 0.33)  # between the bars (inner sides at |y| = 0.32)
+    assert in_core.sum() >= 20  # the 4 m x 0.6 m core on a 0.2 m grid
+    half = 0.5 * (1.7 + 4.0 * np.tan(np.radians(3.0)))
+    assert np.all(np.abs(points[:, 1]) <= half - config.core_margin_m + 1e-6)
+    assert np.all((points[:, 0] >= config.core_margin_m - 1e-6) & (points[:, 0] <= 10.0 - config.core_margin_m + 1e-6))
+    z, y = frames[:, :3, 2], frames[:, :3, 1]
+    np.testing.assert_allclose(z[:, 2], 0.0, atol=1e-9)
+    np.testing.assert_allclose(y, np.tile([0.0, 0.0, 1.0], (len(y), 1)), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(frames[:, :3, :3]), 1.0, atol=1e-9)
+    off_centre = np.abs(points[:, 1]) > 0.05
+    assert np.all(np.sign(z[off_centre, 1]) == np.sign(points[off_centre, 1]))  # outward, to the nearer face
+    # The rim's own frames are the same with and without, and off by default there are none.
+    plain = find_rim(wall, faced)
+    assert len(plain.core_points) == 0
+    np.testing.assert_allclose(plain.T_world_rim, rim.T_world_rim)
+    assert len(rim.seed_frame_indices) == int(rim.is_seed.sum()) + len(points)
+    np.testing.assert_allclose(rim.frames[rim.seed_frame_indices[-1]], frames[-1])
+
+
+def test_no_core_frames_on_bare_ground_or_a_level_top(wall, ground):
+    config = RimConfig(core_frames=True)
+    assert len(find_rim(wall, ground, config=config).core_points) == 0

@@ -87,3 +87,27 @@ def test_seeds_spread_over_the_seed_frames(wall, ground, wall_inventory):
     for frame in count:
         assert np.all(np.diff(seeds.descriptor_distance[seeds.rim_index == frame]) >= 0)
     assert len(count) >= 0.9 * rim.is_seed.sum() > len(np.unique(paper.rim_index))
+
+
+def test_core_frames_seed_stones_into_the_core_behind_a_first_course(wall, ground, wall_inventory):
+    """RimConfig.core_frames: the hollows behind a first course get seeds of their own, each pose
+    carrying its edge frame onto its core frame, with the stone's centroid inside the wall."""
+    import igl
+
+    from drystone.planning.rim import RimConfig
+    from drystone.planning.seeding import SeedingConfig
+
+    scene, _ = lay_course(wall, ground, wall_inventory[:24])
+    rim = find_rim(wall, scene, config=RimConfig(core_frames=True))
+    assert len(rim.core_points) > 0
+    config = SeedingConfig(max_seeds=3000, frame_correspondences=60, spread_over_frames=True)
+    seeds = seed_candidates(wall, rim, wall_inventory, config=config)
+    core = seeds.rim_index >= len(rim.points)
+    assert core.sum() > 0 and (~core).sum() > 0
+    T_stone_edge = np.stack([wall_inventory[s].edges.T_stone_edge[e, side]
+                             for s, e, side in zip(seeds.stone_index, seeds.edge_index, seeds.edge_side)])
+    np.testing.assert_allclose(seeds.T_world_stone @ T_stone_edge, rim.frames[seeds.rim_index], atol=1e-9)
+    distance, _, _, _ = igl.signed_distance(seeds.T_world_stone[core, :3, 3], wall.volume_vertices, wall.volume_faces)
+    assert distance.max() <= 0.0
+    # The core's seeds lie deeper inside than the rim's: their centroids nearer the centre plane.
+    assert np.median(np.abs(seeds.T_world_stone[core, 1, 3])) < np.median(np.abs(seeds.T_world_stone[~core, 1, 3]))

@@ -197,6 +197,19 @@ def test_fitness_prefers_fit_probability_contacts_and_low_places():
     assert np.all((v >= 0) & (v <= 1))
 
 
+def test_volume_term_scales_by_the_volume_share_and_fills_with_the_large_stone():
+    rmse, probability, contacts, height = np.full(3, 0.02), np.full(3, 0.9), np.full(3, 10.0), np.zeros(3)
+    quality = candidate_fitness(rmse, probability, contacts, height)
+    volumes = np.array([0.4, 0.1, 0.1])  # one large stone, or the two small ones that take its place
+    v = candidate_fitness(rmse, probability, contacts, height, volumes, config=SubsetConfig(volume_exponent=1.0))
+    np.testing.assert_allclose(v, quality * volumes / 0.4)
+    flat = candidate_fitness(rmse, probability, contacts, height, volumes)  # the default: no size term
+    np.testing.assert_allclose(flat, quality)
+    conflicts = np.array([[0, 1], [0, 2]])  # the large one overlaps both small ones
+    assert select_subset(v, conflicts).chosen.tolist() == [0]
+    assert select_subset(flat, conflicts).chosen.tolist() == [1, 2]
+
+
 def test_fitness_input_is_checked():
     ones = np.ones(3)
     with pytest.raises(InputError, match="probability must be"):
@@ -205,8 +218,14 @@ def test_fitness_input_is_checked():
         candidate_fitness(np.array([0.1, np.nan, 0.1]), ones, ones, ones)
     with pytest.raises(InputError, match=r"probability must be finite and in \[0, 1\]"):
         candidate_fitness(ones, np.array([0.5, 1.5, 0.5]), ones, ones)
+    with pytest.raises(InputError, match="volume_m3 must be finite and > 0"):
+        candidate_fitness(ones, ones, ones, ones, np.array([0.1, 0.0, 0.1]))
+    with pytest.raises(InputError, match="volume_m3 must be"):
+        candidate_fitness(ones, ones, ones, ones, np.ones(2))
     with pytest.raises(InputError, match="must be finite and > 0"):
         SubsetConfig(rmse_scale_m=0.0)
+    with pytest.raises(InputError, match="volume_exponent"):
+        SubsetConfig(volume_exponent=-1.0)
 
 
 # --- selection -----------------------------------------------------------------------------------

@@ -74,7 +74,7 @@ from drystone.geometry.transforms import (
 from drystone.planning.executor import LocalExecutor
 from drystone.planning.physics_check import ConvexPartsCache, RobustnessConfig
 from drystone.planning.planner import REJECTIONS, PlannerConfig, PlanResult, plan
-from drystone.planning.rim import find_rim
+from drystone.planning.rim import RimConfig, find_rim
 from drystone.planning.scene import PlacedStone, Scene
 from drystone.planning.seeding import SeedingConfig
 from drystone.planning.wall import (
@@ -145,6 +145,8 @@ class BuildConfig:
     iterations had chosen 57 of their 64 placements within 2.5 m of the ends (descriptor hubness,
     see SeedingConfig.frame_correspondences); the next, with the seeds spread, chose 16, 9 of them
     in the middle 5 m. The demo wall (2 m) completes either way, but faster without (cli.DEMO)."""
+    core_seeds: bool = True
+    """Seed the hollows of the wall's core too (RimConfig.core_frames; not in the paper)."""
     execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
     simulated_scan: bool = True
     """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""
@@ -256,7 +258,7 @@ class BuildConfig:
                                       fail_rotation_deg=self.settled_badly_deg)
         seeding = SeedingConfig(max_seeds=self.planner_seeds, frame_correspondences=60 if self.spread_seeds else 0,
                                 spread_over_frames=self.spread_seeds)
-        return PlannerConfig(seeding=seeding, top=self.planner_top,
+        return PlannerConfig(seeding=seeding, rim=RimConfig(core_frames=self.core_seeds), top=self.planner_top,
                              passes=self.planner_passes, physics=PhysicsConfig(), seed=self.seed, robustness=robustness)
 
 

@@ -79,12 +79,14 @@ def write_seeding(
     np.savez_compressed(buffer, stone_ids=np.array(seeds.stone_ids), stone_index=seeds.stone_index, edge_index=seeds.edge_index,
                         edge_side=seeds.edge_side, rim_index=seeds.rim_index, T_world_stone=seeds.T_world_stone,
                         descriptor_distance=seeds.descriptor_distance, depth_to_height=seeds.depth_to_height,
-                        rim_points=rim.points, T_world_rim=rim.T_world_rim, is_key=rim.is_key, is_seed=rim.is_seed)
+                        rim_points=rim.points, T_world_rim=rim.T_world_rim, is_key=rim.is_key, is_seed=rim.is_seed,
+                        core_points=rim.core_points, T_world_core=rim.T_world_core)
     paths = [atomic_write_bytes(out / "seeds.npz", buffer.getvalue())]
     colours = np.tile(COLOURS["rim"], (len(rim.points), 1))
     colours[rim.is_seed] = COLOURS["seed"]
     colours[rim.is_key] = COLOURS["key"]
-    cloud = trimesh.PointCloud(rim.points, colors=colours)
+    colours = np.vstack([colours, np.tile(COLOURS["seed"], (len(rim.core_points), 1))])
+    cloud = trimesh.PointCloud(np.vstack([rim.points, rim.core_points]), colors=colours)
     paths.append(atomic_write_bytes(out / "rim.ply", cloud.export(file_type="ply")))
 
     glb = _wall_scene(wall, scene)

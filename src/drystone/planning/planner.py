@@ -271,8 +271,10 @@ def plan(
 
     start = time.perf_counter()
     keep = survivors[placeable]
+    volumes = np.array([stone.mass.volume_m3 for stone in inventory])
     fitness = candidate_fitness(checked.rmse_m[keep], probability[placeable], checked.contacts[keep],
-                                checked.T_world_stone[keep, 2, 3], config=config.subset)
+                                checked.T_world_stone[keep, 2, 3], volumes[checked.stone_index[keep]],
+                                config=config.subset)
     candidates["candidate_fitness"][keep] = fitness
     conflicts = ConflictGraph.from_conflicts(
         candidate_conflicts(inventory, checked.stone_index[keep], checked.T_world_stone[keep], config=config.subset,

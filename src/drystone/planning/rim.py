@@ -18,7 +18,7 @@ seen from above), so the rim is the zero set of z - h(x, y) on M_b.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -61,6 +61,22 @@ class RimConfig:
     between two rim samples is not missed."""
     key_radius_m: float = 0.75
     """r_key of Eq. 6: rim frames this close to a key frame are seed frames."""
+    core_frames: bool = False
+    """Also seed the wall's core (not in the paper; `core_frames`): frames on the top surface in
+    hollows inside the wall, behind the face stones. The paper's seeds all lie on the rim, where
+    the top of the structure meets the faces, so every stone is set against a face and the core
+    fills only as far as the face stones reach into it: in the freestanding build (51 stones of
+    515 kg on average) the stone filled 40 % of the design cells within 0.4 m of each face below
+    1.75 m and 11 % of those within 0.2 m of the centre plane. Off by default (the paper)."""
+    core_margin_m: float = 0.3
+    """Core frames lie at least this far inside every vertical face of M_b."""
+    core_spacing_m: float = 0.2
+    """Grid spacing of the core frames."""
+    core_hollow_m: float = 0.15
+    """A core frame lies this far or more below the highest point of the top surface within
+    ``core_window_m``: in a hollow, not on top of a stone."""
+    core_window_m: float = 1.0
+    """Width of the square window of the hollow test (a stone's size)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -112,10 +128,32 @@ class Rim:
     is_key: np.ndarray
     is_seed: np.ndarray
     """(K,) bool masks of Eq. 2, 5, 3, the key frames and the seed frames (Eq. 6)."""
+    core_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(C, 3) seed points in hollows of the wall's core (RimConfig.core_frames; not in the paper)."""
+    T_world_core: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    """(C, 4, 4) their frames, oriented as the nearest face's rim frames: z the outward normal of
+    that face (horizontal), x along it, y up; a stone seeded there sits with a face toward it."""
 
     @property
     def seed_indices(self) -> np.ndarray:
         return np.flatnonzero(self.is_seed)
+
+    @property
+    def seed_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points (S, 3), frames (S, 4, 4)): the rim's seed frames, then the core frames. A seed's
+        ``rim_index`` below K is a rim frame, K + c the c-th core frame."""
+        return (np.vstack([self.points[self.is_seed], self.core_points]),
+                np.concatenate([self.T_world_rim[self.is_seed], self.T_world_core]))
+
+    @property
+    def seed_frame_indices(self) -> np.ndarray:
+        """(S,) the index of each of `seed_frames` among the rim frames, then K + c."""
+        return np.concatenate([self.seed_indices, len(self.points) + np.arange(len(self.core_points))])
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(K + C, 4, 4) the rim frames, then the core frames: indexed by a seed's ``rim_index``."""
+        return np.concatenate([self.T_world_rim, self.T_world_core])
 
 
 def _fibonacci_sphere(count: int) -> np.ndarray:
@@ -314,9 +352,64 @@ def find_rim(wall: WallTarget, scene: Scene, *, config: RimConfig = RimConfig())
     _, nearest = cKDTree(near).query(points)
     closest = near_objects[nearest]
     joint, corner, low, key, seed = key_masks(points, closest, config=config)
+    core_points, core_T = (core_frames(wall, top, float(points[low, 2].max()), config=config) if config.core_frames
+                           else (np.zeros((0, 3)), np.zeros((0, 4, 4))))
     return Rim(ok=True, reason="", lift_points=origins, top=top, points=points, T_world_rim=frames,
                face_side=wall.volume_face_side[point_faces], closest_object=closest,
-               is_joint=joint, is_corner=corner, is_low=low, is_key=key, is_seed=seed)
+               is_joint=joint, is_corner=corner, is_low=low, is_key=key, is_seed=seed,
+               core_points=core_points, T_world_core=core_T)
+
+
+def core_frames(wall: WallTarget, top: TopSurface, low_z_m: float, *, config: RimConfig = RimConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Seed frames in the hollows of the wall's core (RimConfig.core_frames; not in the paper).
+
+    Grid points of the top surface M~_r inside M_b, at least ``core_margin_m`` from every
+    vertical face of M_b, no higher than the rim's low band (``low_z_m``, the highest low rim
+    point), and ``core_hollow_m`` below the top surface's highest point within ``core_window_m``.
+    Each frame is turned like the nearest outer face's rim frames (`rim_frames`): z that face's
+    outward normal made horizontal, y up, x = y x z.
+    Returns (points (C, 3), frames (C, 4, 4)).
+    """
+    import igl
+
+    empty = (np.zeros((0, 3)), np.zeros((0, 4, 4)))
+    vertices, faces = np.asarray(wall.volume_vertices), np.asarray(wall.volume_faces)
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    vertical = np.abs(normals[:, 2]) < 0.5
+    outer = vertical & (np.asarray(wall.volume_face_side) != 0)
+    if not outer.any():
+        return empty
+    lower, upper = vertices[:, :2].min(axis=0), vertices[:, :2].max(axis=0)
+    xs = np.arange(lower[0], upper[0] + 1e-9, config.core_spacing_m)
+    ys = np.arange(lower[1], upper[1] + 1e-9, config.core_spacing_m)
+    grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    points = np.column_stack([grid, top.height(grid)])
+    window = max(int(round(config.core_window_m / top.cell_m)), 1)
+    crest = TopSurface(origin_xy=top.origin_xy, cell_m=top.cell_m,
+                       heights_m=ndimage.maximum_filter(top.heights_m, size=window, mode="nearest"))
+    keep = (points[:, 2] <= low_z_m + 1e-9) & (crest.height(grid) - points[:, 2] >= config.core_hollow_m)
+    points = points[keep]
+    if len(points) == 0:
+        return empty
+    inside = igl.fast_winding_number(vertices, faces, points) > 0.5
+    points = points[inside]
+    if len(points) == 0:
+        return empty
+    to_vertical, _, _ = igl.point_mesh_squared_distance(points, vertices, faces[vertical])
+    points = points[to_vertical >= config.core_margin_m**2]
+    if len(points) == 0:
+        return empty
+    _, nearest, _ = igl.point_mesh_squared_distance(points, vertices, faces[outer])
+    z = normals[outer][nearest].copy()
+    z[:, 2] = 0.0
+    z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+    y = np.tile(UP, (len(points), 1))
+    x = np.cross(y, z)
+    frames = np.tile(np.eye(4), (len(points), 1, 1))
+    frames[:, :3, 0], frames[:, :3, 1], frames[:, :3, 2], frames[:, :3, 3] = x, y, z, points
+    return points, frames
 
 
 def _vertex_objects(faces: np.ndarray, objects: np.ndarray, count: int) -> np.ndarray:

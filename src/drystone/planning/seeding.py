@@ -79,7 +79,7 @@ class Seeds:
     edge_side: np.ndarray
     """(N,) int8: which of the edge's two frames (0: meta-face a on the wall face, 1: b)."""
     rim_index: np.ndarray
-    """(N,) int64 rim frame the edge frame is registered onto."""
+    """(N,) int64 rim frame the edge frame is registered onto (K + c: the c-th core frame, `Rim.frames`)."""
     T_world_stone: np.ndarray
     """(N, 4, 4) candidate poses."""
     descriptor_distance: np.ndarray
@@ -133,11 +133,12 @@ def search_volume_samples(
 
 
 def seed_frame_descriptors(wall: WallTarget, rim: Rim, *, config: SeedingConfig = SeedingConfig(), rng: np.random.Generator) -> np.ndarray:
-    """(S, 33) FPFH at the seed frames of ``rim``, on the surface of the active search volume."""
+    """(S, 33) FPFH at the seed frames of ``rim`` (`Rim.seed_frames`: the rim's, then the core's),
+    on the surface of the active search volume."""
     import open3d as o3d
 
-    seed_points = rim.points[rim.is_seed]
-    seed_normals = rim.T_world_rim[rim.is_seed, :3, 2]
+    seed_points, seed_T = rim.seed_frames
+    seed_normals = seed_T[:, :3, 2]
     if len(seed_points) == 0:
         return np.zeros((0, FPFH_BINS))
     radius = config.fpfh.radius_m
@@ -161,10 +162,11 @@ def seed_candidates(
     wall: WallTarget, rim: Rim, stones: Sequence[Stone], *, config: SeedingConfig = SeedingConfig(), seed: int = 0
 ) -> Seeds:
     """The seeded candidate set S for ``stones`` on ``rim`` (see the module docstring)."""
-    if not rim.ok or not rim.is_seed.any() or not stones:
+    if not rim.ok or not (rim.is_seed.any() or len(rim.core_points)) or not stones:
         return _empty(stones)
     rng = np.random.default_rng(seed)
-    seed_rims = rim.seed_indices
+    seed_rims = rim.seed_frame_indices
+    frames = rim.frames
     rim_descriptors = seed_frame_descriptors(wall, rim, config=config, rng=rng)
 
     edge_stone = np.concatenate([np.full(s.edges.count, i) for i, s in enumerate(stones)]).astype(np.int64)
@@ -204,11 +206,11 @@ def seed_candidates(
         pairs_rim[slots], pairs_distance[slots] = seed_rims[frame_of], pair_distance
     T_stone_edge = np.stack([stones[s].edges.T_stone_edge[e] for s, e in zip(edge_stone, edge_local)])  # (E, 2, 4, 4)
     T_edge_stone = np.linalg.inv(T_stone_edge[pairs_edge, pairs_side])
-    T_world_stone = rim.T_world_rim[pairs_rim] @ T_edge_stone
+    T_world_stone = frames[pairs_rim] @ T_edge_stone
 
     # Depth-to-height prefilter on the convex hull of each stone in its candidate pose.
     ratio = np.empty(len(pairs_edge))
-    into_wall = -rim.T_world_rim[pairs_rim, :3, 2]
+    into_wall = -frames[pairs_rim, :3, 2]
     into_wall[:, 2] = 0.0
     into_wall /= np.maximum(np.linalg.norm(into_wall, axis=1, keepdims=True), 1e-12)
     for index, stone in enumerate(stones):

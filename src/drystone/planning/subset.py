@@ -89,10 +89,19 @@ class SubsetConfig:
     height_scale_m: float = 0.3
     """Height above the lowest candidate at which q_height falls to 1/e: the paper's band height
     b = 0.3 m (rim filter), so candidates a course higher count about a third."""
+    volume_exponent: float = 0.0
+    """The weighted mean of the terms above is multiplied by q_volume = (V / V_max)^p, V the
+    candidate stone's volume and V_max the largest among the candidates, p this exponent. With
+    p = 1, Eq. 10's sum is the stone volume placed, weighted by the quality of each placement:
+    a large stone is not outscored by the two small ones that would take its place. p = 0 (the
+    default) scores the quality alone, every stone alike (the paper defines no v_i). Measured on
+    the planner benchmark (`benchmarks/planner.py --spread-seeds`, 40 stones of 490 kg on
+    average): p = 1 placed 19 stones of 3.79 m^3 (519 kg on average), p = 0 placed 23 of 4.24 m^3
+    (478 kg): the fewer, larger stones filled less, so it stays off."""
 
     def __post_init__(self) -> None:
         for name in ("intersection_tolerance_m", "rmse_weight", "probability_weight", "contact_weight", "height_weight",
-                     "mip_relative_gap"):
+                     "mip_relative_gap", "volume_exponent"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
@@ -524,6 +533,7 @@ def candidate_fitness(
     probability: np.ndarray,
     contacts: np.ndarray,
     height_m: np.ndarray,
+    volume_m3: np.ndarray | None = None,
     *,
     config: SubsetConfig = SubsetConfig(),
 ) -> np.ndarray:
@@ -533,13 +543,15 @@ def candidate_fitness(
     probability: (N,) classifier placeability probability in [0, 1] (ones without a classifier);
     contacts: (N,) contact points at the final pose (RegistrationBatch.contacts);
     height_m: (N,) candidate centroid height, metres, any common reference (world z): only the
-    height above the lowest candidate counts.
+    height above the lowest candidate counts;
+    volume_m3: (N,) volume of each candidate's stone, m^3, or None: no size term.
 
-    v = (w_r q_rmse + w_p probability + w_c q_contacts + w_h q_height) / (w_r + w_p + w_c + w_h)
-    with q_rmse = exp(-rmse / s_r), q_contacts = 1 - exp(-contacts / s_c) and
-    q_height = exp(-(h - min h) / s_h); weights and scales are in `SubsetConfig`. Each term lies
-    in [0, 1] and rises with what a mason prefers: a close fit, a likely placeable stone, firm
-    support, and low places filled first.
+    v = q_volume (w_r q_rmse + w_p probability + w_c q_contacts + w_h q_height) / (w_r + w_p + w_c + w_h)
+    with q_rmse = exp(-rmse / s_r), q_contacts = 1 - exp(-contacts / s_c),
+    q_height = exp(-(h - min h) / s_h) and q_volume = (V / max V)^p (1 without volumes); weights,
+    scales and p are in `SubsetConfig`. Each term lies in [0, 1] and rises with what a mason
+    prefers: a close fit, a likely placeable stone, firm support, low places filled first, and
+    large stones set while there is room for them.
     """
     rmse_m = np.asarray(rmse_m, dtype=float)
     probability = np.asarray(probability, dtype=float)
@@ -565,12 +577,21 @@ def candidate_fitness(
     if not np.all(np.isfinite(height_m)):
         bad = int(np.flatnonzero(~np.isfinite(height_m))[0])
         raise InputError(f"height_m must be finite, got {height_m[bad]} at index {bad}")
+    q_volume = np.ones(count)
+    if volume_m3 is not None:
+        volume_m3 = np.asarray(volume_m3, dtype=float)
+        if volume_m3.shape != (count,):
+            raise InputError(f"volume_m3 must be (N,) = ({count},) like rmse_m, got {volume_m3.shape}")
+        if not np.all(np.isfinite(volume_m3) & (volume_m3 > 0)):
+            bad = int(np.flatnonzero(~(np.isfinite(volume_m3) & (volume_m3 > 0)))[0])
+            raise InputError(f"volume_m3 must be finite and > 0, got {volume_m3[bad]} at index {bad}")
+        q_volume = (volume_m3 / volume_m3.max()) ** config.volume_exponent
     q_rmse = np.exp(-rmse_m / config.rmse_scale_m)
     q_contacts = 1.0 - np.exp(-contacts / config.contact_scale)
     q_height = np.exp(-(height_m - height_m.min()) / config.height_scale_m)
     weights = np.array([config.rmse_weight, config.probability_weight, config.contact_weight, config.height_weight])
     terms = np.stack([q_rmse, probability, q_contacts, q_height])
-    return weights @ terms / weights.sum()
+    return q_volume * (weights @ terms) / weights.sum()
 
 
 # --- selection (Eq. 10) --------------------------------------------------------------------------
