@@ -107,6 +107,16 @@ def test_build_config_round_trips_and_refuses_unknown_settings():
         BuildConfig(**TINY, whole_wall_settle_time_s=0.0)
 
 
+def test_core_seeding_is_on_for_new_builds_and_off_for_the_demo_and_builds_stored_before_it():
+    from drystone.cli import DEMO
+
+    assert BuildConfig().planner().rim.core_frames
+    assert not BuildConfig(core_seeds=False).planner().rim.core_frames
+    assert DEMO["core_seeds"] is False
+    stored_before = {k: v for k, v in BuildConfig().to_dict().items() if k != "core_seeds"}
+    assert BuildConfig.from_dict(stored_before).core_seeds is False  # it resumes as it began
+
+
 def _wall_of(database: Inventory, placed: list, config: BuildConfig) -> int:
     """A demo build whose wall holds ``placed`` = [(stone, T_world_stone)], at rest as given."""
     from drystone.planning.scene import Scene

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from drystone.errors import InputError
 from drystone.geometry.transforms import make_transform
 from drystone.planning.rim import RimConfig, find_rim, key_masks
 from drystone.planning.scene import Scene
@@ -136,3 +137,11 @@ def test_core_frames_lie_in_the_hollow_between_the_faces_turned_to_the_nearer_fa
 def test_no_core_frames_on_bare_ground_or_a_level_top(wall, ground):
     config = RimConfig(core_frames=True)
     assert len(find_rim(wall, ground, config=config).core_points) == 0
+    slab = trimesh.creation.box(extents=[6.0, 2.4, 0.4])  # two over the whole footprint: a level top at 0.4 m
+    slab = stone_from_mesh(slab.vertices, slab.faces, stone_id="slab").stone
+    level = ground.with_stone(slab, make_transform(np.eye(3), [2.0, 0.0, 0.2]))
+    level = level.with_stone(slab, make_transform(np.eye(3), [8.0, 0.0, 0.2]))
+    rim = find_rim(wall, level, config=config)
+    assert rim.ok and np.all(rim.points[:, 2] > 0.35) and len(rim.core_points) == 0
+    with pytest.raises(InputError, match="core_spacing_m"):
+        RimConfig(core_spacing_m=0.0)

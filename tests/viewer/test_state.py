@@ -168,6 +168,8 @@ def test_rim_and_search_band():
     assert vertices[:, 2].min() == pytest.approx(0.4) and vertices[:, 2].max() == pytest.approx(0.7)
     assert vertices[:, 0].max() == pytest.approx(1.0)  # the seed point at x = 2 has no seed neighbour
     assert rim_segments(None)["segments"].shape == (0, 2, 3)
+    core = np.array([[1.0, 0.2, 0.1], [1.2, -0.2, 0.1]])  # core seed points (rim.core_frames) come after the rim's
+    np.testing.assert_allclose(rim_segments({**rim, "core": core})["seeds"][-2:], core)
     with pytest.raises(InputError, match="one flag per rim point"):
         rim_segments({"points": rim["points"], "seed": np.ones(3, bool)})
 

@@ -245,6 +245,8 @@ class BuildConfig:
         if unknown:
             raise InputError(f"unknown build settings {unknown}; known: {sorted(known)}")
         values = dict(data)
+        # A build stored before core seeding existed resumes without it, as it began.
+        values.setdefault("core_seeds", False)
         if "execution" in values and isinstance(values["execution"], dict):
             values["execution"] = ExecutionErrorConfig(**values["execution"])
         if "stone_size_range_m" in values:
@@ -888,5 +890,6 @@ def _iteration_arrays(result: PlanResult) -> dict[str, np.ndarray]:
                       candidate_fitness=result.candidate_fitness, candidate_probability=result.candidate_probability,
                       candidate_n_place=n_place)
     if result.rim is not None and result.rim.ok:
-        arrays.update(rim_points=result.rim.points, rim_seed=result.rim.is_seed, rim_key=result.rim.is_key)
+        arrays.update(rim_points=result.rim.points, rim_seed=result.rim.is_seed, rim_key=result.rim.is_key,
+                      rim_core=result.rim.core_points)
     return arrays

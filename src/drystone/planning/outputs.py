@@ -67,7 +67,8 @@ def _wall_scene(wall: WallTarget, scene: Scene):
 def write_seeding(
     out_dir: str | Path, wall: WallTarget, scene: Scene, rim: Rim, seeds: Seeds, stones: Sequence[Stone], *, sample: int = 20
 ) -> list[Path]:
-    """Write seeds.npz (every seed), rim.ply (rim points coloured: grey, seed blue, key red) and
+    """Write seeds.npz (every seed; with the rim's frames and the core's, `Rim.core_points`),
+    rim.ply (rim points coloured: grey, seed blue, key red; then the core's seed points, blue) and
     seeding.glb (the wall, the ground, placed stones, the rim and ``sample`` best seeded stones)."""
     import trimesh
 

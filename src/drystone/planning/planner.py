@@ -232,7 +232,7 @@ def plan(
     if not rim.ok:
         return result((), f"no rim: {rim.reason}")
     if count == 0:
-        return result((), "no seeds: no stone edge frame matched a seed frame on the rim")
+        return result((), "no seeds: no stone edge frame matched a seed frame on the rim or in the core")
 
     start = time.perf_counter()
     space = search_space(wall, scene)

@@ -8,7 +8,9 @@
    above, with a frame at each point: z the normal of M_b, x tangent to the path;
 4. key frames (Eq. 2-5): joints (the closest rigid object changes), corners (the path turns by
    more than cos^-1 0.5), within the low band (band height b = 0.3 m, r_b = 0.5);
-5. seed frames (Eq. 6): every rim frame within r_key = 0.75 m of a key frame.
+5. seed frames (Eq. 6): every rim frame within r_key = 0.75 m of a key frame;
+6. optionally (not in the paper, `RimConfig.core_frames`) seed frames in the hollows of the
+   wall's core, behind the face stones (`core_frames`).
 
 The paper re-meshes the struck points by Poisson reconstruction. Here M~_r is a height field: the
 upper envelope of the struck points on a grid, closed over gaps and smoothed, which lofts over
@@ -24,6 +26,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from drystone.errors import InputError
 from drystone.planning.scene import Scene
 from drystone.planning.wall import WallTarget
 
@@ -66,8 +69,11 @@ class RimConfig:
     hollows inside the wall, behind the face stones. The paper's seeds all lie on the rim, where
     the top of the structure meets the faces, so every stone is set against a face and the core
     fills only as far as the face stones reach into it: in the freestanding build (51 stones of
-    515 kg on average) the stone filled 40 % of the design cells within 0.4 m of each face below
-    1.75 m and 11 % of those within 0.2 m of the centre plane. Off by default (the paper)."""
+    515 kg on average) stone filled 40 % of the design cells below 1.75 m that lie within 0.4 m of
+    a face, and 11 % of those within 0.2 m of the centre plane. A core frame's descriptor
+    (`seeding.seed_frame_descriptors`) sees only the floor of its hollow, no face of M_b, so its
+    closest stone edges are those that fit the hollow's shape, not a face. Off by default (the
+    paper); the construction loop turns it on (BuildConfig.core_seeds)."""
     core_margin_m: float = 0.3
     """Core frames lie at least this far inside every vertical face of M_b."""
     core_spacing_m: float = 0.2
@@ -77,6 +83,14 @@ class RimConfig:
     ``core_window_m``: in a hollow, not on top of a stone."""
     core_window_m: float = 1.0
     """Width of the square window of the hollow test (a stone's size)."""
+
+    def __post_init__(self) -> None:
+        for name in ("core_spacing_m", "core_window_m"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"{name} must be finite and > 0, got {getattr(self, name)}")
+        for name in ("core_margin_m", "core_hollow_m"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise InputError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,7 +120,8 @@ class TopSurface:
 
 @dataclass(frozen=True, kw_only=True)
 class Rim:
-    """The rim path with its frames and masks (all arrays indexed by rim point k)."""
+    """The rim path with its frames and masks (arrays indexed by rim point k, but for the core
+    frames ``core_points`` and ``T_world_core``, indexed by core frame c)."""
 
     ok: bool
     """False when there is no rim (the wall is complete, or the structure does not reach M_b)."""

@@ -10,7 +10,9 @@ ratio (a stone standing on end, likely to topple; ref. 41) or a centroid outside
 and the n = 2x10^4 pairs with the closest descriptors are kept. Optionally (not in the paper;
 SeedingConfig.frame_correspondences, spread_over_frames) each seed frame is also paired with its
 closest edges and the n are kept round robin over the seed frames, so that every socket of the
-rim gets candidates, not only the frames whose descriptors happen to be near many edges.
+rim gets candidates, not only the frames whose descriptors happen to be near many edges. The
+core frames of the rim (RimConfig.core_frames, not in the paper) are seed frames like the rim's,
+after them: a seed's ``rim_index`` K + c is the c-th core frame (`Rim.frames`).
 """
 
 from __future__ import annotations

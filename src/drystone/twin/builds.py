@@ -264,5 +264,6 @@ def _iteration_arrays(blob: bytes) -> tuple[dict[str, np.ndarray] | None, dict[s
                       ("stone_id", "T_world_stone", "rejection", "fitness", "probability", "n_place")}
     rim = None
     if "rim_points" in arrays:
-        rim = {"points": arrays["rim_points"], "seed": arrays["rim_seed"], "key": arrays["rim_key"]}
+        rim = {"points": arrays["rim_points"], "seed": arrays["rim_seed"], "key": arrays["rim_key"],
+               "core": arrays.get("rim_core", np.zeros((0, 3)))}
     return candidates, rim

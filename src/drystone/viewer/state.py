@@ -384,7 +384,8 @@ def rim_segments(rim: Mapping[str, Any] | None) -> dict[str, np.ndarray]:
     """The rim path as line segments and its seed and key points.
 
     Returns ``{"segments": (R - 1, 2, 3), "seeds": (S, 3), "keys": (K, 3)}`` (metres, world);
-    empty arrays when there is no rim.
+    empty arrays when there is no rim. The seeds are the rim's seed points, then the core's
+    (``rim["core"]``, `drystone.planning.rim.core_frames`), when the iteration had any.
     """
     empty = {"segments": np.zeros((0, 2, 3)), "seeds": np.zeros((0, 3)), "keys": np.zeros((0, 3))}
     if not rim:
@@ -397,7 +398,8 @@ def rim_segments(rim: Mapping[str, Any] | None) -> dict[str, np.ndarray]:
     if len(seed) != len(points) or len(key) != len(points):
         raise InputError(f"rim seed and key must have one flag per rim point ({len(points)}), got {len(seed)} and {len(key)}")
     segments = np.stack([points[:-1], points[1:]], axis=1) if len(points) > 1 else np.zeros((0, 2, 3))
-    return {"segments": segments, "seeds": points[seed], "keys": points[key]}
+    core = np.asarray(rim.get("core", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+    return {"segments": segments, "seeds": np.vstack([points[seed], core]), "keys": points[key]}
 
 
 def search_band(rim: Mapping[str, Any] | None, *, band_height_m: float) -> tuple[np.ndarray, np.ndarray]:
