@@ -1,7 +1,7 @@
 """Freestanding wall benchmark: the paper's wall built closed loop in simulation, in parts if need be.
 
     python benchmarks/freestanding_wall.py [--db freestanding.db] [--iterations 5] [--stones 300]
-                                           [--workers 2] [--seeds 20000] [--top 5000] [--passes 2]
+                                           [--workers 2] [--seeds 20000] [--top 5000] [--passes 2] [--core-seeds]
 
 The paper's freestanding wall design (10 m x 1.7 m x 4 m, 3 deg rake on both faces;
 `drystone/planning/walls/freestanding.toml`) built by `drystone.construction.loop` from generated
@@ -38,6 +38,8 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=5_000)
     parser.add_argument("--passes", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--core-seeds", action="store_true",
+                        help="seed the hollows of the wall's core too (BuildConfig.core_seeds; a new build only)")
     parser.add_argument("--report", action="store_true", help="write the report now even if the build is not finished")
     parser.add_argument("--out", default="freestanding-report")
     args = parser.parse_args()
@@ -71,7 +73,7 @@ def main() -> None:
             outcome = None
             print(f"build {builds[-1]['id']} in {database.url} is {builds[-1]['status']}: {builds[-1]['reason']}")
         else:
-            config = BuildConfig(site_stones=args.stones, stone_size_range_m=(0.5, 1.2), seed=args.seed,
+            config = BuildConfig(site_stones=args.stones, stone_size_range_m=(0.5, 1.2), seed=args.seed, core_seeds=args.core_seeds,
                                  planner_seeds=args.seeds, planner_top=args.top, planner_passes=args.passes,
                                  max_iterations=args.iterations)
             outcome = build_wall(example_design("freestanding"), database=database, config=config, parts=parts,

@@ -86,7 +86,7 @@ def _load_digitize_config(path):
 
 DEMO = {"wall": "demo", "stones": 48, "size_range": (0.4, 0.65), "inventory_min": 20, "inventory_max": 30,
         "seeds": 3000, "top": 600, "passes": 1, "position_sigma_m": 0.03, "rotation_sigma_deg": 3.0,
-        "grasp_planning": False, "spread_seeds": False, "core_seeds": False}
+        "grasp_planning": False, "spread_seeds": False}
 """The main job's embedded defaults: a 2 m x 0.8 m wall from 48 site stones, in about 10 minutes on 2 cores
 (quiet: seed 0 complete in 6.9 min, seed 1 in 6.8 min, on a day this machine ran ~30 % faster than when seed 0
 took 9.7 min; with 36 site stones and 24 at most in the inventory seed 0 stopped at 5.6 min, the stones left too
@@ -96,9 +96,7 @@ site stones get no valid grasp on their perceived segment and most wall placemen
 plan yet, so the demo wall would stay a few stones high (README, "What works today").
 It seeds with the paper's closest pairs (``BuildConfig.spread_seeds`` off): the 2 m wall has no middle
 far from its ends to starve, and on the same quiet machine the demo took 8.9 min that way and 11.1 min
-with the seeds spread (both complete, 17 stones after 11 planner iterations, every stone at rest).
-Nor does it seed the core (``BuildConfig.core_seeds`` off): 0.7 m thick, the wall has no core behind its
-face stones."""
+with the seeds spread (both complete, 17 stones after 11 planner iterations, every stone at rest)."""
 
 
 def _build_progress(console):
@@ -179,7 +177,7 @@ def _run_build(args: argparse.Namespace, *, defaults: dict | None = None) -> int
                                  planner_top=args.top or defaults.get("top", 5_000),
                                  planner_passes=args.passes or defaults.get("passes", 2),
                                  spread_seeds=not getattr(args, "paper_seeds", False) and defaults.get("spread_seeds", True),
-                                 core_seeds=not getattr(args, "paper_seeds", False) and defaults.get("core_seeds", True),
+                                 core_seeds=bool(getattr(args, "core_seeds", False)) and not getattr(args, "paper_seeds", False),
                                  simulated_scan=not args.perfect_scan, max_iterations=args.max_iterations, execution=execution,
                                  grasp_planning=not getattr(args, "stand_in_grasp", False) and defaults.get("grasp_planning", True),
                                  finding=getattr(args, "finding", None) or defaults.get("finding", "perception"),
@@ -699,8 +697,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--top", type=int, default=None, help="n_top sent to physics (default 5000; demo 600)")
         p.add_argument("--passes", type=int, choices=(1, 2), default=None, help="registration+physics passes (2; demo 1)")
         p.add_argument("--paper-seeds", action="store_true",
-                       help="seed with the paper's n closest descriptor pairs on the rim only, instead of every socket "
-                            "of the rim and the hollows of the core (BuildConfig.spread_seeds, core_seeds; the demo always does)")
+                       help="seed with the paper's n closest descriptor pairs instead of every socket of the rim "
+                            "(BuildConfig.spread_seeds; the demo always does)")
+        p.add_argument("--core-seeds", action="store_true",
+                       help="seed the hollows of the wall's core too (BuildConfig.core_seeds; not in the paper, off: "
+                            "measured, it did not fill the core)")
         p.add_argument("--perfect-scan", action="store_true", help="digitize from the true meshes instead of simulated scans")
         p.add_argument("--finding", choices=("perception", "truth"), default=None,
                        help="find site stones with the perception pipeline (default) or by the simulation's truth")

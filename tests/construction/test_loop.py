@@ -107,13 +107,10 @@ def test_build_config_round_trips_and_refuses_unknown_settings():
         BuildConfig(**TINY, whole_wall_settle_time_s=0.0)
 
 
-def test_core_seeding_is_on_for_new_builds_and_off_for_the_demo_and_builds_stored_before_it():
-    from drystone.cli import DEMO
-
-    assert BuildConfig().planner().rim.core_frames
-    assert not BuildConfig(core_seeds=False).planner().rim.core_frames
-    assert DEMO["core_seeds"] is False
-    stored_before = {k: v for k, v in BuildConfig().to_dict().items() if k != "core_seeds"}
+def test_core_seeding_reaches_the_planner_and_builds_stored_before_it_resume_without_it():
+    assert BuildConfig(core_seeds=True).planner().rim.core_frames
+    assert not BuildConfig().planner().rim.core_frames
+    stored_before = {k: v for k, v in BuildConfig(core_seeds=True).to_dict().items() if k != "core_seeds"}
     assert BuildConfig.from_dict(stored_before).core_seeds is False  # it resumes as it began
 
 

@@ -145,8 +145,17 @@ class BuildConfig:
     iterations had chosen 57 of their 64 placements within 2.5 m of the ends (descriptor hubness,
     see SeedingConfig.frame_correspondences); the next, with the seeds spread, chose 16, 9 of them
     in the middle 5 m. The demo wall (2 m) completes either way, but faster without (cli.DEMO)."""
-    core_seeds: bool = True
-    """Seed the hollows of the wall's core too (RimConfig.core_frames; not in the paper)."""
+    core_seeds: bool = False
+    """Seed the hollows of the wall's core too (RimConfig.core_frames; not in the paper). Off: it
+    did not fill the core. The freestanding benchmark built with it (fs6) against the build
+    without it (fs5), from the same site: after 52 placements 8.8 m^3 of stone in the design
+    against 6.6 m^3 and 1.91 m high against 1.72 m, but at about the same height (1.91 m and
+    1.99 m) the same void below it (74.5 % and 74.6 %) and the same core (stone in 8-16 % of the
+    cells within 0.2 m of the centre plane below 1.75 m, against 11 %). The core's candidates
+    passed physics and, being low, were chosen first, then most failed the robustness release
+    (156 of one iteration's 224 "fragile" candidates lay in the core) or had no grasp in the
+    narrow hollow (14 of its 24), and the rounds ran out: 4.2 placements per iteration
+    (iterations 1-10) instead of 7.6 (1-9), 36 s of planner per placed stone instead of 21 s."""
     execution: ExecutionErrorConfig = field(default_factory=ExecutionErrorConfig)
     simulated_scan: bool = True
     """Digitize each stone from a simulated in-hand scan (else from its true mesh, as a perfect scan)."""

@@ -73,7 +73,7 @@ class RimConfig:
     a face, and 11 % of those within 0.2 m of the centre plane. A core frame's descriptor
     (`seeding.seed_frame_descriptors`) sees only the floor of its hollow, no face of M_b, so its
     closest stone edges are those that fit the hollow's shape, not a face. Off by default (the
-    paper); the construction loop turns it on (BuildConfig.core_seeds)."""
+    paper), and in the construction loop too (BuildConfig.core_seeds, where it is measured)."""
     core_margin_m: float = 0.3
     """Core frames lie at least this far inside every vertical face of M_b."""
     core_spacing_m: float = 0.2
