@@ -874,7 +874,7 @@ def build_parser() -> argparse.ArgumentParser:
     seeds.add_argument("--seed", type=int, default=0)
     seeds.add_argument("--sample", type=int, default=20, help="seeded stones drawn in seeding.glb")
     seeds.add_argument("--core-seeds", action="store_true",
-                       help="seed the hollows of the wall's core too, as the construction loop does (RimConfig.core_frames)")
+                       help="seed the hollows of the wall's core too (RimConfig.core_frames; not in the paper)")
     seeds.add_argument("--out", default="seeds")
     seeds.set_defaults(func=cmd_plan_seeds)
     register = with_db(plan.add_parser("register", help="seed, register by TICR and physics-check candidate placements"))

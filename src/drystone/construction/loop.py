@@ -148,7 +148,7 @@ class BuildConfig:
     core_seeds: bool = False
     """Seed the hollows of the wall's core too (RimConfig.core_frames; not in the paper). Off: it
     did not fill the core. The freestanding benchmark built with it (fs6) against the build
-    without it (fs5), from the same site: after 52 placements 8.8 m^3 of stone in the design
+    without it (fs5), from the same site: after 53 placements 8.8 m^3 of stone in the design
     against 6.6 m^3 and 1.91 m high against 1.72 m, but at about the same height (1.91 m and
     1.99 m) the same void below it (74.5 % and 74.6 %) and the same core (stone in 8-16 % of the
     cells within 0.2 m of the centre plane below 1.75 m, against 11 %). The core's candidates
