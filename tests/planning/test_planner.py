@@ -101,7 +101,8 @@ def test_the_robust_placements_of_boxes_on_the_ground_all_pass_the_check(planned
 
 def test_after_a_fragile_round_the_best_unchecked_survivors_are_checked_in_one_batch(planned, monkeypatch):
     """RobustnessConfig.pool: the second round checks, with the new choice, the best unchecked
-    survivors up to the pool size; with pool 0 only the chosen placements are ever checked."""
+    survivors up to the pool size, or all of them with None (the default); with pool 0 only the
+    chosen placements are ever checked."""
     import drystone.planning.planner as planner
     from drystone.planning.physics_check import RobustnessConfig
 
@@ -125,6 +126,9 @@ def test_after_a_fragile_round_the_best_unchecked_survivors_are_checked_in_one_b
     pooled, checked = run(5)
     assert pooled.ok and len(checked) >= 2 and checked[0] == len(plain.placements)
     assert checked[1] == min(5, pooled.counts["placeable"] - checked[0]) > 1  # more than the one new choice
+    every, checked_every = run(None)
+    assert every.ok and checked_every[0] == checked[0]
+    assert checked_every[1] == every.counts["placeable"] - checked_every[0] > checked[1]  # every unchecked survivor
     alone, checked_alone = run(0)
     assert sum(checked_alone) == alone.counts["release-checked"] < pooled.counts["release-checked"]
 

@@ -414,19 +414,27 @@ class RobustnessConfig:
     2 workers): 15 stones, none fell, its top over 68 % of the design, 6.6 min of compute. The
     planner's other checks of chosen placements (an approach direction, a grasp at the target)
     run in the same rounds and share this bound, with ``releases`` 0 too (`planner._Rounds`)."""
-    pool: int = 24
-    """From the second round on, each round checks, with the newly chosen placements, the best
-    unchecked survivors by fitness up to this many in all (in one batch): late in a build most
-    survivors are fragile and the rounds would otherwise check one or two a round (0: only the
-    chosen ones)."""
+    pool: int | None = None
+    """After a round that chose a fragile placement, the next checks, with the newly chosen
+    placements, the best unchecked survivors by fitness up to this many in all (in one batch):
+    late in a build most survivors are fragile and the rounds would otherwise check one or two a
+    round (0: only the chosen ones; None: every unchecked survivor). With 24 the freestanding
+    build stalled at 2 m: late in it its planner iterations checked 280 of their 1100-1400
+    survivors, 85 % of the checked were fragile, and it found 2-6 placements an iteration. Six
+    iterations continued from that stalled twin (57 stones, 1.99 m, 20 iterations) with every
+    survivor checked and every placement released six times (``confirm_releases`` everywhere):
+    700-1100 survivors checked an iteration, 6-8 placements, the wall 74 stones and 2.6 m high;
+    with 24 and three releases (the fall spots confirmed): 278 checked, 2-6 placements, 67 stones,
+    still 1.99 m (both run side by side on 2 cores; 60-70 s more of this stage an iteration)."""
     execution: ExecutionErrorConfig = field(
         default_factory=lambda: ExecutionErrorConfig(position_sigma_m=0.03, rotation_sigma_deg=3.0))
     """The sampled release error: the demo's (`drystone run`: 3 cm, 3 deg). A loop with another
     machine error should pass its own."""
 
     def __post_init__(self) -> None:
-        if self.releases < 0 or self.confirm_releases < 0 or self.max_failures < 0 or self.rounds < 1 or self.pool < 0:
-            raise InputError(f"releases, confirm_releases, max_failures and pool must be >= 0 and rounds >= 1, got "
+        if (self.releases < 0 or self.confirm_releases < 0 or self.max_failures < 0 or self.rounds < 1
+                or (self.pool is not None and self.pool < 0)):
+            raise InputError(f"releases, confirm_releases, max_failures and pool (or None) must be >= 0 and rounds >= 1, got "
                              f"{self.releases}, {self.confirm_releases}, {self.max_failures}, {self.pool} and {self.rounds}")
         spots = np.asarray(self.confirm_at, dtype=float)
         if len(self.confirm_at) and (spots.ndim != 2 or spots.shape[1] != 3 or not np.all(np.isfinite(spots))):

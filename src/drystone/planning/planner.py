@@ -385,10 +385,11 @@ class _Rounds:
         chose a fragile one), of the best unchecked survivors with them (RobustnessConfig.pool)."""
         robust = self.config.robustness
         new = subset.chosen[~self.robust[subset.chosen] & (self.verdict[subset.chosen] == 0)]
-        if pool and len(new) < robust.pool:
+        size = len(self.weights) if robust.pool is None else robust.pool
+        if pool and len(new) < size:
             unchecked = np.flatnonzero(~self.robust & (self.verdict == 0) & (self.weights > 0))
             unchecked = unchecked[~np.isin(unchecked, new)]
-            best = unchecked[np.argsort(-self.weights[unchecked], kind="stable")][:robust.pool - len(new)]
+            best = unchecked[np.argsort(-self.weights[unchecked], kind="stable")][:size - len(new)]
             new = np.concatenate([new, best])
         if not len(new):
             return
