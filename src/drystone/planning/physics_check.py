@@ -375,8 +375,16 @@ class RobustnessConfig:
     Cost: releases x the checked placements, up to a few hundred drops per planner iteration late
     in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded)."""
 
-    releases: int = 3
-    """Releases per checked placement (0: no check)."""
+    releases: int = 6
+    """Releases per checked placement (0: no check). Each release after the first drops only the
+    placements none of whose releases has failed yet, so most of the cost is the first. Late in
+    the freestanding build, with every survivor checked (``pool``), the placements that passed 3
+    releases (and 3 more near a fall spot) fell far more often when executed than those that
+    passed 6: continued from the same stalled twin, 8 of 25 planned placements fell in 2.5
+    iterations (and knocked 4 others off) against 7 of 41 in 6 iterations with 6 releases
+    (knocking 9 off). The chosen placements are the lucky ones of a population that mostly fails
+    (85 % of the checked there): 10 releases each of one iteration's 8 chosen placements, on the
+    twin it was planned on, failed 0-3 (after the loop's procedure, the neighbours free: 0-7)."""
     confirm_releases: int = 3
     """Further releases of a placement that passed the first ``releases`` and lies within
     ``confirm_within_m`` of a spot in ``confirm_at``; their failures count with the first ones
@@ -422,10 +430,10 @@ class RobustnessConfig:
     build stalled at 2 m: late in it its planner iterations checked 280 of their 1100-1400
     survivors, 85 % of the checked were fragile, and it found 2-6 placements an iteration. Six
     iterations continued from that stalled twin (57 stones, 1.99 m, 20 iterations) with every
-    survivor checked and every placement released six times (``confirm_releases`` everywhere):
-    700-1100 survivors checked an iteration, 6-8 placements, the wall 74 stones and 2.6 m high;
-    with 24 and three releases (the fall spots confirmed): 278 checked, 2-6 placements, 67 stones,
-    still 1.99 m (both run side by side on 2 cores; 60-70 s more of this stage an iteration)."""
+    survivor checked and 6 releases: 700-1100 survivors checked an iteration, 6-8 placements, the
+    wall 77 stones, 2.79 m high, 12.2 m^3 of stone in the design; with 24 and 3 releases (the fall
+    spots confirmed): 278 checked, 2-6 placements, 67 stones, 2.33 m, 11.5 m^3 (both run side by
+    side on 2 cores; 40-65 s more of this stage an iteration)."""
     execution: ExecutionErrorConfig = field(
         default_factory=lambda: ExecutionErrorConfig(position_sigma_m=0.03, rotation_sigma_deg=3.0))
     """The sampled release error: the demo's (`drystone run`: 3 cm, 3 deg). A loop with another
