@@ -373,7 +373,9 @@ class RobustnessConfig:
     spot, where the confirming releases, ``confirm_releases``, now catch them).
 
     Cost: releases x the checked placements, up to a few hundred drops per planner iteration late
-    in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded)."""
+    in a build (0.5-14 s of the subset stage per planner iteration in those runs, loaded). With
+    every survivor checked (``pool`` None) and 6 releases: the planner benchmark's subset stage
+    61 s of the whole iteration's 118 s (2,155 survivors, each released at least once)."""
 
     releases: int = 6
     """Releases per checked placement (0: no check). Each release after the first drops only the
