@@ -3,7 +3,8 @@ no grasp reaches into the ground; force closure of point contacts; partial-view 
 gravity torque the jaws must resist through the scan; the friction two jaw contacts need to hold
 a stone (squeeze along a tilted contact, weight, twist); jaws on a slope at different heights are
 not antipodal; a heavy bar held off its centroid cannot be held; grasps centred on the centroid;
-the ground hidden behind a stone is not planned into."""
+the ground hidden behind a stone is not planned into; a boulder whose upper faces slope past the
+friction cone is held from above only by jaws that reach below them."""
 
 from __future__ import annotations
 
@@ -37,6 +38,9 @@ from drystone.grasping.gripper import GripperConfig, gripper_boxes
 
 SIZE = np.array([0.8, 0.5, 0.4])  # a box lying on flat ground at z = 0
 MU = GripperConfig().friction_coefficient
+SHORT_JAWS = GripperConfig(jaw_height_m=0.4)
+"""Jaws as tall as the box: the tests that put the palm 3 cm above a 0.4 m top (the jaws then end
+3 cm above the ground) are drawn for them; the packaged jaws are longer and would reach into it."""
 
 
 def box_target(rng, *, ground=True) -> GraspTarget:
@@ -115,11 +119,12 @@ def test_a_pinch_across_an_edge_pair_fails_force_closure(rng):
     # whose faces are 58 deg off the closing line: outside a friction cone of atan(0.6) = 31 deg
     diagonal = math.atan2(SIZE[1], SIZE[0])
     R = rotation_about_axis([0.0, 0.0, 1.0], diagonal - math.pi / 2)  # EE y along the diagonal
-    T = make_transform(R, [0.0, 0.0, SIZE[2] - 0.5 * GripperConfig().jaw_height_m + 0.03])
-    check = evaluate_grasp(T, 1.2, target)
+    T = make_transform(R, [0.0, 0.0, SIZE[2] - 0.5 * SHORT_JAWS.jaw_height_m + 0.03])
+    check = evaluate_grasp(T, 1.2, target, gripper=SHORT_JAWS)
     assert not check.ok and check.reason == "not_antipodal"
     # the same gripper turned to close across the long faces holds
-    across = evaluate_grasp(make_transform(rotation_about_axis([0.0, 0.0, 1.0], math.pi / 2), T[:3, 3]), 1.2, target)
+    across = evaluate_grasp(make_transform(rotation_about_axis([0.0, 0.0, 1.0], math.pi / 2), T[:3, 3]), 1.2, target,
+                            gripper=SHORT_JAWS)
     assert across.ok and across.grasp.width_m == pytest.approx(SIZE[0], abs=0.01)
 
 
@@ -259,7 +264,7 @@ def test_the_hold_torque_is_the_closed_form_of_the_tilted_spin():
 
 
 def test_a_heavy_stone_held_far_from_its_centroid_cannot_be_held(rng):
-    gripper, config = GripperConfig(), GraspConfig()
+    gripper, config = SHORT_JAWS, GraspConfig()
     base = box_target(rng)
     # from above across the short width, the jaws 0.3 m along x from the centroid
     T = make_transform(None, [0.3, 0.0, SIZE[2] - 0.5 * gripper.jaw_height_m + 0.03])
@@ -267,11 +272,11 @@ def test_a_heavy_stone_held_far_from_its_centroid_cannot_be_held(rng):
     for mass, holds in ((0.3 * capacity / (9.81 * 0.3), True), (2.0 * capacity / (9.81 * 0.3), False)):
         target = GraspTarget(points_world=base.points_world, normals_world=base.normals_world,
                              centroid_world=base.centroid_world, obstacles_world=base.obstacles_world, mass_kg=mass)
-        check = evaluate_grasp(T, 0.7, target)
+        check = evaluate_grasp(T, 0.7, target, gripper=gripper)
         assert check.ok is holds and check.reason == ("" if holds else "cannot_hold")
     # the same heavy stone held across its centroid is fine
     centred = make_transform(None, [0.0, 0.0, T[2, 3]])
-    assert evaluate_grasp(centred, 0.7, target).ok
+    assert evaluate_grasp(centred, 0.7, target, gripper=gripper).ok
 
 
 def test_grasps_slide_along_the_jaw_width_onto_the_centroid(rng):
@@ -381,7 +386,7 @@ def test_the_twist_the_grip_resists_through_the_scan_is_the_hold_torque():
 
 
 def test_jaws_on_a_slope_at_different_heights_are_not_antipodal(rng):
-    gripper = GripperConfig()
+    gripper = SHORT_JAWS  # ending 0.37 m below the top, above the prism's foot
     height, slope = 0.4, math.radians(25.0)  # 25 deg: within the friction cone of atan(0.6) = 31 deg
     foot = 0.3 + height * math.tan(slope)
     T = make_transform(None, [0.0, 0.0, height - 0.5 * gripper.jaw_height_m + 0.03])
@@ -391,14 +396,14 @@ def test_jaws_on_a_slope_at_different_heights_are_not_antipodal(rng):
     points, normals, centroid = _prism([[-0.3, 0.0], [foot, 0.0], [0.3, height], [-0.3, height]], 0.8, rng)
     target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid,
                          obstacles_world=np.zeros((0, 3)))
-    check = evaluate_grasp(T, 1.0, target)
+    check = evaluate_grasp(T, 1.0, target, gripper=gripper)
     assert not check.ok and check.reason == "not_antipodal"
     # both sides sloped alike: the jaws touch both at their lower edges, the line between them
     # lies 25 deg from each normal, within the cones
     points, normals, centroid = _prism([[-foot, 0.0], [foot, 0.0], [0.3, height], [-0.3, height]], 0.8, rng)
     target = GraspTarget(points_world=points, normals_world=normals, centroid_world=centroid,
                          obstacles_world=np.zeros((0, 3)))
-    assert evaluate_grasp(T, 1.2, target).ok
+    assert evaluate_grasp(T, 1.2, target, gripper=gripper).ok
 
 
 def test_a_heavy_bar_is_held_near_its_centroid_and_not_far_from_it(rng):
@@ -466,3 +471,39 @@ def test_the_compiled_box_test_and_first_cut_agree_with_the_gripper_boxes(rng):
         inside = (np.abs(local[:, 0]) <= 0.3 - 1e-9) & (np.abs(local[:, 1]) <= 0.9 - 1e-9)
         assert inside.any() and np.all(cut[r][inside])
         assert np.all(np.abs(local[cut[r], 0]) <= 0.3 + 1e-9) and np.all(np.abs(local[cut[r], 1]) <= 0.9 + 1e-9)
+
+
+def _hip_roofed_boulder(rng, *, side_m=0.9, eaves_m=0.45, count=8000) -> GraspTarget:
+    """A boulder of the paper's size (1.3 t): a square block, walls vertical up to ``eaves_m``,
+    then four 45 deg faces up to a point, on flat ground."""
+    half = 0.5 * side_m
+    corners = [[sx * half, sy * half, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, eaves_m)]
+    mesh = trimesh.convex.convex_hull(np.array(corners + [[0.0, 0.0, eaves_m + half]]))
+    points, normals, _ = sample_surface(mesh.vertices, mesh.faces, count, rng=rng)
+    keep = normals[:, 2] > -0.5  # the bottom lies on the ground, unseen
+    xs = np.arange(-1.5, 1.5, 0.04)
+    grid = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)
+    return GraspTarget(points_world=points[keep], normals_world=normals[keep], centroid_world=mesh.center_mass,
+                       obstacles_world=np.column_stack([grid, np.zeros(len(grid))]), mass_kg=2700.0 * mesh.volume)
+
+
+def test_a_boulder_whose_upper_faces_slope_past_the_friction_cone_is_held_from_above_only_below_them(rng):
+    """Jaws that end above the eaves touch only the 45 deg faces (outside the 31 deg cone) and slip
+    off; jaws that reach below them close on the vertical walls. The packaged gripper's do
+    (heap.toml): the paper's gripper held stones of 997 +- 438 kg, this one weighs 1.3 t."""
+    from drystone.grasping.gripper import load_heap_config
+
+    target = _hip_roofed_boulder(rng)
+    top = np.array([0.0, 0.0, 0.9])
+
+    def from_above(gripper: GripperConfig, yaw_deg: float):
+        R = rotation_about_axis([0.0, 0.0, 1.0], math.radians(yaw_deg))
+        local = (np.vstack([target.points_world, target.obstacles_world]) - top) @ R
+        height = descend(local, gripper, 1.3, margin_m=GraspConfig().collision_margin_m)
+        return evaluate_grasp(make_transform(R, top + [0.0, 0.0, height]), 1.3, target, gripper=gripper)
+
+    for yaw_deg in range(0, 90, 15):
+        assert not from_above(SHORT_JAWS, yaw_deg).ok
+    assert from_above(SHORT_JAWS, 0.0).reason == "not_antipodal"
+    held = from_above(load_heap_config().gripper, 0.0)
+    assert held.ok and held.grasp.contacts_world[:, 2].max() <= 0.45 + 1e-6  # on the walls, below the eaves

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -25,6 +26,9 @@ from drystone.sim.inhand_scan import (
 from drystone.stones.gripper_jaws import GripperJaws
 
 SIGMA_M = InHandScanConfig().range_noise_m
+SHORT_JAWS = InHandScanConfig(jaw_height_m=0.4)
+"""Jaws shorter than the test stones are long (the packaged ones are 0.8 m): the tests of what the
+jaws hide look for the stone's faces beyond the pads."""
 
 
 def ellipsoid() -> trimesh.Trimesh:
@@ -61,13 +65,13 @@ def box_signed_distance(points: np.ndarray, jaws: GripperJaws) -> np.ndarray:
 @pytest.fixture(scope="module")
 def ellipsoid_scan() -> InHandScan:
     mesh = ellipsoid()
-    return simulate_inhand_scan(mesh.vertices, mesh.faces, rng=np.random.default_rng(7))
+    return simulate_inhand_scan(mesh.vertices, mesh.faces, rng=np.random.default_rng(7), config=SHORT_JAWS)
 
 
 @pytest.fixture(scope="module")
 def box_scan_noise_free() -> InHandScan:
     mesh = box()
-    config = InHandScanConfig(range_noise_m=0.0)
+    config = replace(SHORT_JAWS, range_noise_m=0.0)
     return simulate_inhand_scan(mesh.vertices, mesh.faces, rng=np.random.default_rng(8), config=config)
 
 

@@ -55,7 +55,8 @@ class GripperConfig:
     jaw_width_m: float = _JAWS.jaw_width_m
     """Extent of a jaw pad along EE x (the in-hand scan's jaws, `GripperJaws`)."""
     jaw_height_m: float = _JAWS.jaw_height_m
-    """Extent of a jaw along EE z: how deep the jaws reach below the palm."""
+    """Extent of a jaw along EE z: how deep the jaws reach below the palm (0.8 m: a boulder 0.6-1 m
+    high is held from above below its widest section; heap.toml)."""
     jaw_thickness_m: float = _JAWS.jaw_thickness_m
     """Extent of a jaw along EE y."""
     palm_width_m: float = 0.40

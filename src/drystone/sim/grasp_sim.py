@@ -61,7 +61,7 @@ class SimGripper:
 
     jaw_width_m: float = 0.30
     """Jaw pad extent along EE x."""
-    jaw_height_m: float = 0.40
+    jaw_height_m: float = 0.80
     """Jaw extent along EE z."""
     jaw_thickness_m: float = 0.08
     """Jaw extent along EE y."""

@@ -77,8 +77,9 @@ class MachineConfig:
     """Half the width (y) and depth of the boom's box."""
     dipper_half_section_m: tuple[float, float] = (0.14, 0.18)
     gripper_half_extents_m: tuple[float, float, float] = (0.2, 0.55, 0.4)
-    """The gripper (rotator, palm and jaws) as one box hanging below the dipper tip (heap.toml: jaws
-    reach 0.40 m below a 0.30 m palm, openings up to 1.3 m)."""
+    """The gripper (rotator, palm and jaws) as one box hanging below the dipper tip, sized for jaws
+    reaching 0.40 m below a 0.30 m palm, openings up to 1.3 m (heap.toml's jaws now reach 0.80 m;
+    the perception figures in the README were measured with this box, which only occludes)."""
     cabin_lidar_m: tuple[float, float, float] = (0.9, 0.55, 3.55)
     """Cabin LiDAR position in the slew frame: on the roof, at the middle of the cab's front edge.
     Of its rays toward the ground 3-8 m ahead (within +-2 m, where `observe_site` puts the pile,

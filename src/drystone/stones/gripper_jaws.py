@@ -23,8 +23,8 @@ class GripperJaws:
     """Distance between the inner faces of the two jaws (the stone's width where it is held)."""
     jaw_width_m: float = 0.30
     """Extent of a jaw along x."""
-    jaw_height_m: float = 0.40
-    """Extent of a jaw along z."""
+    jaw_height_m: float = 0.80
+    """Extent of a jaw along z (how far the jaws reach below the palm; `drystone.grasping.gripper`)."""
     jaw_thickness_m: float = 0.08
     """Extent of a jaw along y."""
 
