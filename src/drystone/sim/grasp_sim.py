@@ -50,20 +50,24 @@ from drystone.geometry.transforms import (
     rotation_angle,
 )
 from drystone.sim.physics import GRAVITY_M_S2, HeightField, RigidBody
+from drystone.stones.gripper_jaws import GripperJaws
 
 FAILURES = ("collision", "slip_on_closure", "wedge_pushed_out", "dropped", "slip_in_hold")
 """Ways a simulated grasp fails (module docstring)."""
+
+
+_JAWS = GripperJaws(opening_m=1.0)  # the jaw sizes, as the grasp model and the in-hand scan have them
 
 
 @dataclass(frozen=True, kw_only=True)
 class SimGripper:
     """The gripper's boxes (metres), closing force and friction, as `GripperConfig` gives them."""
 
-    jaw_width_m: float = 0.30
+    jaw_width_m: float = _JAWS.jaw_width_m
     """Jaw pad extent along EE x."""
-    jaw_height_m: float = 0.80
+    jaw_height_m: float = _JAWS.jaw_height_m
     """Jaw extent along EE z."""
-    jaw_thickness_m: float = 0.08
+    jaw_thickness_m: float = _JAWS.jaw_thickness_m
     """Jaw extent along EE y."""
     palm_width_m: float = 0.40
     """Palm extent along EE x."""
