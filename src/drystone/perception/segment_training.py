@@ -68,8 +68,9 @@ class TrainingConfig:
     """How the segmenter is trained (module docstring). The shipped model: these defaults with
     ``crop_px=(160, 224)``, 40 minutes on one thread, then continued on the same renders plus
     cabin views with the machine in sight; then continued at a working width of 640 px on 640 x 480
-    cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up). Its file's metadata lists
-    each run's data and settings."""
+    cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up); then continued on 1920 new
+    cabin views (``learning_rate`` 1e-3, 60 minutes on two threads, 8,949 steps). Its file's
+    metadata lists each run's data and settings."""
 
     steps: int = 20000
     """Optimiser steps at most."""
@@ -101,7 +102,7 @@ class TrainingConfig:
     small_stone_area_px: float = 0.0
     """Stones smaller than this (pixels at the working resolution, before the crop's zoom) weigh
     (this / area)^0.5 in the loss, at most ``MAX_SMALL_STONE_WEIGHT`` (module docstring); 0: every
-    pixel weighs the same. Measured: continuing the shipped model for 40 minutes (one thread, 946
+    pixel weighs the same. Measured: continuing the model shipped then for 40 minutes (one thread, 946
     steps, learning rate 1e-3) on its 640 x 480 cabin views with 1600 raised the 2D AP50 of 96
     held-out cabin views (render seed 7) from 80.8 to 83.8 % and the recall from 83.3 to 86.2 %
     (no run without it for the same time, so the share of the longer training is unknown), but
