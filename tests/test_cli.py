@@ -156,8 +156,10 @@ def test_perceive_a_scattered_site_with_the_truth_masks(tmp_path, capsys):
 def test_segment_dataset_then_evaluate_the_shipped_model(tmp_path, capsys):
     data = tmp_path / "renders"
     assert main(["segment", "dataset", str(data), "--count", "2", "--seed", "5", "--size", "160x120",
-                 "--views-per-pile", "2"]) == 0
+                 "--views-per-pile", "2", "--hfov", "65,75"]) == 0
     assert len(list(data.glob("*.npz"))) == 2 and (data / "dataset.json").is_file()
+    assert json.loads((data / "dataset.json").read_text())["hfov_deg_range"] == [65.0, 75.0]
+    assert main(["segment", "dataset", str(tmp_path / "bad"), "--count", "1", "--hfov", "75"]) == 2
     capsys.readouterr()
     assert main(["segment", "evaluate", str(data), "--json", str(tmp_path / "eval.json")]) == 0
     figures = json.loads((tmp_path / "eval.json").read_text())

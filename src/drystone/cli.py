@@ -272,8 +272,14 @@ def cmd_segment(args: argparse.Namespace) -> int:
         from drystone.sim.piles import load_stone_meshes
 
         width, height = (int(v) for v in args.size.lower().split("x"))
+        try:
+            hfov = tuple(float(v) for v in args.hfov.split(","))
+        except ValueError:
+            hfov = ()
+        if len(hfov) != 2 or not 0 < hfov[0] <= hfov[1] < 180:
+            raise DrystoneError(f"--hfov must be MIN,MAX degrees with 0 < MIN <= MAX < 180, got {args.hfov!r}")
         render_dataset(args.dir, args.count, seed=args.seed, image_size=(width, height), views_per_pile=args.views_per_pile,
-                       machine_fraction=args.machine_fraction,
+                       machine_fraction=args.machine_fraction, hfov_deg_range=hfov,
                        meshes=load_stone_meshes(args.real_stones, units=args.units, scale=args.scale) if args.real_stones else None)
         return 0
     return {"train": segment_training.segment_train_command, "evaluate": segment_training.segment_evaluate_command,
@@ -754,6 +760,9 @@ def build_parser() -> argparse.ArgumentParser:
     seg_dataset.add_argument("--size", default="320x240", help="WIDTHxHEIGHT (default 320x240)")
     seg_dataset.add_argument("--views-per-pile", type=int, default=8)
     seg_dataset.add_argument("--machine-fraction", type=float, default=0.0, help="share of views from the cabin, the arm in sight")
+    seg_dataset.add_argument("--hfov", default="55,75",
+                             help="MIN,MAX horizontal field of view of the views, degrees (default 55,75; "
+                                  "the shipped model's cabin views: 65,75)")
     seg_dataset.add_argument("--real-stones", default=None, help="folder of stone meshes to pile instead of generated ones")
     seg_dataset.add_argument("--units", default="cm", help="units of --real-stones (default cm)")
     seg_dataset.add_argument("--scale", type=float, default=5.0, help="scale of --real-stones (default 5: boulders)")
