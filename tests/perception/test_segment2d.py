@@ -335,6 +335,33 @@ def test_training_continues_a_model_at_another_working_width(tmp_path):
         st.train(folder, tmp_path / "x.pt", config=config, initial=base, segmenter_config=TINY)
 
 
+def test_training_reads_several_folders_and_refuses_a_missing_one(tmp_path):
+    rng = np.random.default_rng(4)
+    folders = [tmp_path / "seed_a", tmp_path / "seed_b"]
+    for k, folder in enumerate(folders):
+        folder.mkdir()
+        for i in range(k + 1):  # one render in the first folder, two in the second
+            rgb, instance = textured_image(rng, (64, 96), [((30, 30 + 10 * i), 14)])
+            np.savez_compressed(folder / f"image_{i:06d}.npz", rgb=rgb, instance=instance.astype(np.int16))
+    base = StoneSegmenter(build_network(TINY.widths), config=TINY, metadata={"dataset": "discs"})
+    config = st.TrainingConfig(steps=2, batch_size=2, crop_px=(64, 96), threads=1)
+    st.train(folders, tmp_path / "both.pt", config=config, initial=base)
+    loaded = StoneSegmenter.load(tmp_path / "both.pt")
+    assert loaded.metadata["trainings"][-1]["samples"] == 3
+    assert str(folders[0]) in loaded.metadata["dataset"] and str(folders[1]) in loaded.metadata["dataset"]
+    assert len(st.read_dataset(folders, max_samples=2)) == 2
+    with pytest.raises(InputError, match="does not exist"):
+        st.train([folders[0], tmp_path / "nowhere"], tmp_path / "never.pt", config=config, initial=base)
+    assert not (tmp_path / "never.pt").exists()
+    # The command line takes the folders the same way.
+    from drystone.cli import main
+
+    base.save(tmp_path / "base.pt")
+    assert main(["segment", "train", *map(str, folders), "--out", str(tmp_path / "cli.pt"), "--init",
+                 str(tmp_path / "base.pt"), "--steps", "1", "--threads", "1"]) == 0
+    assert StoneSegmenter.load(tmp_path / "cli.pt").metadata["trainings"][-1]["samples"] == 3
+
+
 def test_small_stones_weigh_more_in_the_loss_by_the_square_root_of_their_area():
     rng = np.random.default_rng(2)
     # Both stones on the middle column, so that the crop's random left-right flip maps each onto itself.

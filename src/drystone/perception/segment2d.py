@@ -31,13 +31,15 @@ trained further at another width (`drystone.perception.segment_training.train` w
 trained further at 640 px on 640 x 480 views from the simulated excavator's cabin camera, its arm
 in sight (`drystone.sim.camera.render_dataset` with ``machine_fraction=1``), which is the camera
 the site perception sees through; then trained for an hour more on 1920 new cabin views (four
-times the views of the first 640 px run). Its file's metadata lists every run's data and settings.
+times the views of the first 640 px run), then 90 minutes more on those and 960 more (2880 views).
+Its file's metadata lists every run's data and settings.
 Only running the 320 px network at 640 px raised the 3D AP50 (> 30 % visible) of
 ``benchmarks/perception.py --piles 4`` from 0.57 to 0.72 (the outlines of small stones); with the
 training at that width it is 0.79 on 8 piles. The hour on new views raised the 2D AP50 of 96
 held-out cabin views from 80.8 to 87.3 % and, on 24 simulated piles seen by neither training nor
 the benchmark (seeds 3000-3023, 6 views), the 3D AP50 (> 30 % visible) from 0.857 to 0.883 and the
-recall of those stones from 0.862 to 0.887 (README).
+recall of those stones from 0.862 to 0.887 (README). The 90 minutes on 2880 views raised them to
+90.3 %, 0.898 and 0.901 (README).
 """
 
 from __future__ import annotations

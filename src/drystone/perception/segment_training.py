@@ -69,8 +69,9 @@ class TrainingConfig:
     ``crop_px=(160, 224)``, 40 minutes on one thread, then continued on the same renders plus
     cabin views with the machine in sight; then continued at a working width of 640 px on 640 x 480
     cabin views (``learning_rate`` 1.5e-3, 40 minutes, a 2 % warm-up); then continued on 1920 new
-    cabin views (``learning_rate`` 1e-3, 60 minutes on two threads, 8,949 steps). Its file's
-    metadata lists each run's data and settings."""
+    cabin views (``learning_rate`` 1e-3, 60 minutes on two threads, 8,949 steps); then on those
+    and 960 more in five folders (``learning_rate`` 1e-3, 90 minutes on two threads, 13,144
+    steps). Its file's metadata lists each run's data and settings."""
 
     steps: int = 20000
     """Optimiser steps at most."""
@@ -194,9 +195,14 @@ def dataset_files(directory: str | os.PathLike) -> list[Path]:
     return files
 
 
-def read_dataset(directory: str | os.PathLike, *, max_samples: int | None = None) -> list[Sample]:
-    """Every sample of a dataset folder (the first ``max_samples`` by name if given)."""
-    files = dataset_files(directory)
+def read_dataset(directory: str | os.PathLike | Sequence[str | os.PathLike], *,
+                 max_samples: int | None = None) -> list[Sample]:
+    """Every sample of a dataset folder, or of several folders one after the other (the first
+    ``max_samples`` of them, by name within each folder, if given)."""
+    folders = [directory] if isinstance(directory, (str, os.PathLike)) else list(directory)
+    if not folders:
+        raise InputError("no dataset folder given")
+    files = [f for folder in folders for f in dataset_files(folder)]
     if max_samples is not None:
         files = files[:max_samples]
     return [read_sample(f) for f in files]
@@ -581,7 +587,7 @@ def _checkpoint(segmenter, run_record, step, start, history, out_path) -> None:
 
 
 def train(
-    dataset_dir: str | os.PathLike,
+    dataset_dir: str | os.PathLike | Sequence[str | os.PathLike],
     out_path: str | os.PathLike,
     *,
     config: TrainingConfig = TrainingConfig(),
@@ -591,8 +597,8 @@ def train(
     max_samples: int | None = None,
     progress: Callable[[int, int, float, float], None] | None = None,
 ) -> tuple[StoneSegmenter, list[dict]]:
-    """Train a segmenter on a synthetic dataset folder (module docstring) and write it to
-    ``out_path`` (checkpoints on the way); returns the segmenter and the loss history.
+    """Train a segmenter on a synthetic dataset folder, or several (module docstring), and write
+    it to ``out_path`` (checkpoints on the way); returns the segmenter and the loss history.
 
     New weights by default (``segmenter_config`` None: the defaults). With ``initial`` (a
     `StoneSegmenter` or model file) training continues from its weights and settings instead;
@@ -602,6 +608,8 @@ def train(
     went from the 320 x 240 renders to the cabin camera's 640 x 480 views."""
     torch = _torch()
     samples = read_dataset(dataset_dir, max_samples=max_samples)
+    if not isinstance(dataset_dir, (str, os.PathLike)):
+        dataset_dir = " + ".join(str(folder) for folder in dataset_dir)
     torch.manual_seed(config.seed)
     if initial is None:
         segmenter_config = SegmenterConfig() if segmenter_config is None else segmenter_config
@@ -794,7 +802,7 @@ def _config_from_args(args, base: TrainingConfig) -> TrainingConfig:
 
 
 def segment_train_command(args) -> int:
-    """``drystone segment train DIR --out FILE [--init MODEL] [--working-width PX] [--learning-rate LR]
+    """``drystone segment train DIR [DIR ...] --out FILE [--init MODEL] [--working-width PX] [--learning-rate LR]
     [--small-stone-area PX] [--minutes M] [--steps N] [--threads T] [--seed S] [--test DIR]``."""
     config = _config_from_args(args, TrainingConfig())
     segmenter, _ = train(args.dir, args.out, config=config, initial=getattr(args, "init", None),
