@@ -362,6 +362,41 @@ def test_training_reads_several_folders_and_refuses_a_missing_one(tmp_path):
     assert StoneSegmenter.load(tmp_path / "cli.pt").metadata["trainings"][-1]["samples"] == 3
 
 
+def test_fit_reads_a_generator_once_and_keeps_no_raw_sample(tmp_path):
+    """`train` hands `fit` the dataset as a generator: each raw image is turned into its training
+    tensors as it is read and then let go, so a large dataset needs half the memory."""
+    import gc
+    import weakref
+
+    rng = np.random.default_rng(5)
+    alive, served = [], []
+
+    def renders(count):
+        for i in range(count):
+            rgb, instance = textured_image(rng, (64, 96), [((30, 30 + 8 * i), 13)])
+            sample = st.Sample(rgb=rgb, instance=instance, name=f"disc {i}")
+            alive.append(weakref.ref(sample))
+            served.append(i)
+            yield sample
+
+    def raw_samples_alive(*_):
+        gc.collect()
+        counts.append(sum(ref() is not None for ref in alive))
+
+    counts = []
+    segmenter = StoneSegmenter(build_network(TINY.widths), config=TINY)
+    config = st.TrainingConfig(steps=50, batch_size=2, crop_px=(64, 96), threads=1)
+    st.fit(segmenter, renders(4), tmp_path / "gen.pt", config=config, progress=raw_samples_alive)
+    assert served == [0, 1, 2, 3] and counts == [0]  # read once, none held while training
+    assert StoneSegmenter.load(tmp_path / "gen.pt").metadata["trainings"][-1]["samples"] == 4
+    background = (st.Sample(rgb=np.zeros((64, 96, 3), np.uint8), instance=np.full((64, 96), -1)) for _ in range(2))
+    with pytest.raises(InputError, match="at least one stone"):
+        st.fit(segmenter, background, tmp_path / "none.pt", config=config)
+    with pytest.raises(InputError, match="at least one sample"):
+        st.fit(segmenter, iter(()), tmp_path / "none.pt", config=config)
+    assert not (tmp_path / "none.pt").exists()
+
+
 def test_small_stones_weigh_more_in_the_loss_by_the_square_root_of_their_area():
     rng = np.random.default_rng(2)
     # Both stones on the middle column, so that the crop's random left-right flip maps each onto itself.
